@@ -1,0 +1,5 @@
+import sys
+
+from neuralsurf.cli import main
+
+sys.exit(main())

@@ -1,0 +1,106 @@
+"""NeuS / IDR captures: ``cameras_sphere.npz`` (or ``cameras.npz``), ``image/``, ``mask/``.
+
+For view i, ``world_mat_i`` is the 3x4 projection ``K [R | t]`` (padded to 4x4) in the world
+frame and ``scale_mat_i`` maps the unit sphere onto the region of interest
+(``world = scale_mat @ normalised``), so it defines the normalised frame directly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from neuralsurf.data.images import read_image
+from neuralsurf.data.normalize import Normalization
+from neuralsurf.data.scene import Capture
+from neuralsurf.errors import NeuralsurfError, where
+
+CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
+IMAGE_DIRS = ("image", "images")
+SUFFIXES = {".png", ".jpg", ".jpeg"}
+
+
+def detect(path: Path) -> bool:
+    return path.is_dir() and any((path / f).is_file() for f in CAMERA_FILES)
+
+
+def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split a 3x4 projection ``K [R | t]`` into K (3, 3) and camera-to-world (4, 4), OpenCV."""
+    M = P[:, :3]
+    if np.linalg.det(M) < 0:  # P is defined up to scale; pick the sign with det(R) = +1
+        P, M = -P, -M
+    K, R = scipy.linalg.rq(M)
+    signs = np.diag(np.sign(np.diag(K)))
+    K, R = K @ signs, signs @ R
+    center = -np.linalg.solve(M, P[:, 3])
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = center
+    return K / K[2, 2], c2w
+
+
+def _list_images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in SUFFIXES)
+
+
+def load(path: Path) -> Capture:
+    cam_file = next(path / f for f in CAMERA_FILES if (path / f).is_file())
+    image_dir = next((path / d for d in IMAGE_DIRS if (path / d).is_dir()), None)
+    if image_dir is None:
+        raise NeuralsurfError(f"{where(path)}: no 'image/' or 'images/' folder beside {cam_file.name}")
+    images = _list_images(image_dir)
+    if not images:
+        raise NeuralsurfError(f"{where(image_dir)}: no images (.png/.jpg) in the folder")
+    try:
+        cams = dict(np.load(cam_file))
+    except (OSError, ValueError, EOFError) as exc:
+        raise NeuralsurfError(f"cannot read {where(cam_file)}: {exc}") from None
+    n = len(images)
+    missing = [i for i in range(n) if f"world_mat_{i}" not in cams]
+    if missing:
+        raise NeuralsurfError(
+            f"{where(cam_file)}: no 'world_mat_{missing[0]}' for image "
+            f"'{images[missing[0]].name}' ({n} images, {n - len(missing)} cameras)"
+        )
+    mask_paths = None
+    mask_dir = path / "mask"
+    if mask_dir.is_dir():
+        mask_paths = _list_images(mask_dir)
+        if len(mask_paths) < n:
+            raise NeuralsurfError(
+                f"{where(mask_dir)}: {len(mask_paths)} masks for {n} images in {where(image_dir)}"
+            )
+    first = read_image(images[0], f"view 0 of {cam_file.name}")
+    height, width = first.shape[:2]
+
+    scale_mat = cams.get("scale_mat_0")
+    Ks, c2ws = [], []
+    for i in range(n):
+        world = np.asarray(cams[f"world_mat_{i}"], np.float64)
+        if not np.all(np.isfinite(world)):
+            raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' contains NaN or inf")
+        if abs(np.linalg.det(world[:3, :3])) < 1e-12:
+            raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' is singular")
+        K, c2w = decompose_projection(world[:3, :4])
+        Ks.append(K)
+        c2ws.append(c2w)
+    region = None
+    if scale_mat is not None:
+        scale_mat = np.asarray(scale_mat, np.float64)
+        region = Normalization("format", scale_mat, f"scale_mat_0 of {cam_file.name}")
+    return Capture(
+        format="neus",
+        root=path,
+        source=cam_file.name,
+        names=[p.name for p in images],
+        image_paths=images,
+        K=np.stack(Ks),
+        c2w=np.stack(c2ws),
+        width=width,
+        height=height,
+        mask_paths=mask_paths,
+        region=region,
+        frame_labels=[f"view {i} of {cam_file.name}" for i in range(n)],
+    )

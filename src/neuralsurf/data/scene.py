@@ -1,0 +1,282 @@
+"""The one scene model every stage uses, and the step that turns a loader's capture into it.
+
+A loader (``transforms.py``, ``neus.py``, ``colmap.py``, ``synthetic.py``) returns a
+:class:`Capture` in the input's own world coordinates with OpenCV camera axes; :func:`build_scene`
+chooses the normalised frame (region of interest inside the unit sphere), selects the split,
+downscales, and checks every image against its intrinsics.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from neuralsurf.data import images as imio
+from neuralsurf.data.cameras import camera_rays, check_poses
+from neuralsurf.data.normalize import Normalization, normalize
+from neuralsurf.errors import NeuralsurfError, where
+
+Split = Literal["train", "test", "all"]
+
+
+@dataclass
+class Capture:
+    """What a loader read, before normalisation. All arrays are for every frame of the input."""
+
+    format: str
+    root: Path
+    source: str  # file the cameras came from, for error messages
+    names: list[str]
+    image_paths: list[Path]
+    K: np.ndarray  # (N, 3, 3) pixel intrinsics at full resolution
+    c2w: np.ndarray  # (N, 4, 4) camera-to-world, OpenCV axes, input world coordinates
+    width: int
+    height: int
+    mask_paths: list[Path] | None = None
+    distortion: np.ndarray | None = None  # (N, 6) k1 k2 k3 k4 p1 p2, or None
+    splits: dict[str, list[int]] | None = None  # the format's own splits, if it has them
+    region: Normalization | None = None  # region of interest given by the format
+    points: np.ndarray | None = None  # (M, 3) SfM points, if any
+    alpha_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    frame_labels: list[str] | None = None  # "frame 12 of transforms.json" per frame
+    # For in-memory captures (synthetic scenes): frame index -> (rgb (H,W,3), mask (H,W)|None).
+    pixels: Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None = None
+    background: tuple[float, float, float] | None = None  # known background for in-memory
+    pixel_masks: bool = False  # whether ``pixels`` returns masks
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Scene:
+    """Posed images in the normalised frame (region of interest inside the unit sphere).
+
+    ``K`` (N, 3, 3) are pixel intrinsics after downscaling; ``c2w`` (N, 4, 4) camera-to-world in
+    OpenCV axes in the normalised frame; ``to_world`` (4, 4) maps normalised points to the
+    input's world coordinates (meshes are exported with it). ``background`` is the colour RGBA
+    images were composited on, or None when the background is real scenery.
+    """
+
+    format: str
+    root: Path
+    split: Split
+    image_names: list[str]
+    K: torch.Tensor
+    c2w: torch.Tensor
+    to_world: torch.Tensor
+    width: int
+    height: int
+    distortion: torch.Tensor | None
+    background: tuple[float, float, float] | None
+    normalization: Normalization
+    split_rule: str
+    has_masks: bool
+    downscale: int
+    notes: list[str]
+    _load: Callable[[int], tuple[np.ndarray, np.ndarray | None]] = field(repr=False)
+    streaming: bool = False
+    _cache: OrderedDict = field(default_factory=OrderedDict, repr=False)
+    _images: torch.Tensor | None = field(default=None, repr=False)
+    _masks: torch.Tensor | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.image_names)
+
+    def _frame(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        item = self._load(i)
+        self._cache[i] = item
+        if self.streaming and len(self._cache) > 8:
+            self._cache.popitem(last=False)
+        return item
+
+    def image(self, i: int) -> torch.Tensor:
+        """Image i as float32 (H, W, 3) in [0, 1]."""
+        if self._images is not None:
+            return self._images[i]
+        return torch.from_numpy(self._frame(i)[0])
+
+    def mask(self, i: int) -> torch.Tensor | None:
+        """Mask i as bool (H, W), or None when the scene has no masks."""
+        if self._masks is not None:
+            return self._masks[i]
+        m = self._frame(i)[1]
+        return None if m is None else torch.from_numpy(m)
+
+    @property
+    def images(self) -> torch.Tensor:
+        """All images, (N, H, W, 3) float32. Loads everything (avoid with ``streaming``)."""
+        if self._images is None:
+            self._images = torch.stack([self.image(i) for i in range(len(self))])
+            self._cache.clear()
+        return self._images
+
+    @property
+    def masks(self) -> torch.Tensor | None:
+        """All masks, (N, H, W) bool, or None."""
+        if not self.has_masks:
+            return None
+        if self._masks is None:
+            self._masks = torch.stack([self.mask(i) for i in range(len(self))])
+        return self._masks
+
+    def rays(
+        self, image_index: int | torch.Tensor, pixels: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Origins and unit directions (P, 3) in the normalised frame.
+
+        image_index: an int or (P,) long; pixels: (P, 2) integer (col, row) — centres at +0.5 —
+        or float continuous pixel coordinates.
+        """
+        idx = torch.as_tensor(image_index, dtype=torch.long)
+        if idx.dim() == 0:
+            idx = idx.expand(pixels.shape[0])
+        dist = None if self.distortion is None else self.distortion[idx]
+        return camera_rays(self.K[idx], self.c2w[idx], pixels, dist)
+
+    def world_to_normalized(self, points: torch.Tensor) -> torch.Tensor:
+        """Map world points (P, 3) into the normalised frame."""
+        inv = torch.linalg.inv(self.to_world.double())
+        return (points.double() @ inv[:3, :3].T + inv[:3, 3]).to(points.dtype)
+
+    def normalized_to_world(self, points: torch.Tensor) -> torch.Tensor:
+        """Map normalised points (P, 3) back to the input's world coordinates."""
+        m = self.to_world.to(points.dtype)
+        return points @ m[:3, :3].T + m[:3, 3]
+
+
+def select_split(
+    capture: Capture, split: Split, holdout_every: int
+) -> tuple[list[int], str]:
+    """Indices of the frames in ``split`` and a description of the rule used."""
+    n = len(capture.names)
+    if split == "all":
+        rule = "all views"
+        if capture.splits:
+            rule += f" (the format's splits: {', '.join(sorted(capture.splits))})"
+        return list(range(n)), rule
+    if capture.splits:
+        if split not in capture.splits:
+            name = "val" if split == "test" and "val" in capture.splits else None
+            if name is None:
+                raise NeuralsurfError(
+                    f"{where(capture.root)}: the capture has no '{split}' split "
+                    f"(it has {', '.join(sorted(capture.splits))})"
+                )
+            split_name = name
+        else:
+            split_name = split
+        return capture.splits[split_name], f"the format's own '{split_name}' split"
+    if holdout_every <= 0:
+        raise NeuralsurfError(f"holdout_every must be positive, got {holdout_every}")
+    test = [i for i in range(n) if i % holdout_every == 0]
+    train = [i for i in range(n) if i % holdout_every != 0] or test
+    idx = train if split == "train" else test
+    return idx, f"every {holdout_every}th view held out for 'test' (views 0, {holdout_every}, …)"
+
+
+def build_scene(
+    capture: Capture,
+    split: Split = "train",
+    downscale: int = 1,
+    holdout_every: int = 8,
+    center: tuple[float, float, float] | None = None,
+    radius: float | None = None,
+    streaming: bool = False,
+    check_images: bool = True,
+) -> Scene:
+    """Normalise, split, downscale and check a capture. See :class:`Scene`."""
+    if downscale < 1 or int(downscale) != downscale:
+        raise NeuralsurfError(f"downscale must be a positive integer, got {downscale}")
+    check_poses(capture.c2w, capture.names, capture.source)
+    norm = normalize(capture, center=center, radius=radius)
+    idx, rule = select_split(capture, split, holdout_every)
+    if not idx:
+        raise NeuralsurfError(f"{where(capture.source)}: the '{split}' split has no views")
+    if capture.mask_paths is not None and len(capture.mask_paths) < len(capture.names):
+        raise NeuralsurfError(
+            f"{where(capture.root)}: {len(capture.mask_paths)} masks for "
+            f"{len(capture.names)} images (every image needs a mask)"
+        )
+    to_world = norm.to_world
+    inv = np.linalg.inv(to_world)
+    scale = np.cbrt(np.linalg.det(to_world[:3, :3]))
+    c2w = np.stack([inv @ capture.c2w[i] for i in idx])
+    c2w[:, :3, :3] *= scale  # undo the similarity's scale: rotations stay orthonormal
+    K = capture.K[idx].copy()
+    K[:, :2, :] /= downscale
+    width, height = capture.width // downscale, capture.height // downscale
+    labels = capture.frame_labels or [f"frame {i}" for i in range(len(capture.names))]
+    is_rgba = capture.pixels is None
+    has_masks = capture.mask_paths is not None or capture.pixel_masks
+    background = capture.background
+
+    def load(j: int) -> tuple[np.ndarray, np.ndarray | None]:
+        i = idx[j]
+        if capture.pixels is not None:
+            rgb, mask = capture.pixels(i)
+        else:
+            arr = imio.read_image(capture.image_paths[i], labels[i])
+            if arr.shape[0] != capture.height or arr.shape[1] != capture.width:
+                raise NeuralsurfError(
+                    f"image {where(capture.image_paths[i], labels[i])} is "
+                    f"{arr.shape[1]}x{arr.shape[0]} but {capture.source} says "
+                    f"{capture.width}x{capture.height}"
+                )
+            mask = None
+            if arr.shape[-1] == 4:
+                rgb = imio.composite(arr, capture.alpha_background)
+                mask = arr[..., 3] > 0.5
+            elif arr.shape[-1] == 1:
+                rgb = np.repeat(arr, 3, -1)
+            else:
+                rgb = arr
+            if capture.mask_paths is not None:
+                mask = imio.read_mask(capture.mask_paths[i], f"mask of {labels[i]}")
+                if mask.shape != (capture.height, capture.width):
+                    raise NeuralsurfError(
+                        f"mask {where(capture.mask_paths[i])} is {mask.shape[1]}x"
+                        f"{mask.shape[0]} but its image is {capture.width}x{capture.height}"
+                    )
+        rgb = imio.resize(rgb, downscale).astype(np.float32)
+        if mask is not None:
+            mask = imio.resize(mask[..., None].astype(np.float32), downscale)[..., 0] > 0.5
+        return np.ascontiguousarray(rgb), mask
+
+    if is_rgba and capture.image_paths:
+        first = imio.read_image(capture.image_paths[idx[0]], labels[idx[0]])
+        if first.shape[-1] == 4:
+            background = capture.alpha_background
+            has_masks = True
+    scene = Scene(
+        format=capture.format,
+        root=capture.root,
+        split=split,
+        image_names=[capture.names[i] for i in idx],
+        K=torch.from_numpy(K).float(),
+        c2w=torch.from_numpy(c2w).float(),
+        to_world=torch.from_numpy(to_world).float(),
+        width=width,
+        height=height,
+        distortion=None
+        if capture.distortion is None
+        else torch.from_numpy(capture.distortion[idx]).float(),
+        background=background,
+        normalization=norm,
+        split_rule=rule,
+        has_masks=has_masks,
+        downscale=downscale,
+        notes=list(capture.notes),
+        _load=load,
+        streaming=streaming,
+    )
+    if check_images and not streaming:
+        scene.images  # noqa: B018 - load now so a bad image fails here, not mid-training
+    return scene

@@ -1,0 +1,178 @@
+"""instant-NGP / NeRF-synthetic / nerfstudio ``transforms*.json`` captures.
+
+Cameras are OpenGL camera-to-world (x right, y up, looking along -z); they are converted to
+OpenCV axes here. Intrinsics come from ``fl_x fl_y cx cy w h`` (top level or per frame), or
+from ``camera_angle_x`` (and ``camera_angle_y``) alone with the principal point at the centre.
+Distortion ``k1 k2 (k3 k4) p1 p2`` is kept and modelled in ray generation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from neuralsurf.data.cameras import opengl_to_opencv
+from neuralsurf.data.images import read_image
+from neuralsurf.data.scene import Capture
+from neuralsurf.errors import NeuralsurfError, where
+
+SPLIT_FILES = {"train": "transforms_train.json", "val": "transforms_val.json",
+               "test": "transforms_test.json"}
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG", ".exr")
+
+
+def detect(path: Path) -> bool:
+    if path.is_file():
+        return path.suffix == ".json"
+    return (path / "transforms.json").is_file() or (path / SPLIT_FILES["train"]).is_file()
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise NeuralsurfError(f"cannot read {where(path)}: {exc}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise NeuralsurfError(f"{where(path)} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise NeuralsurfError(f"{where(path)}: expected a JSON object at the top level")
+    frames = data.get("frames")
+    if not isinstance(frames, list):
+        raise NeuralsurfError(f"{where(path)} has no 'frames' list")
+    if not frames:
+        raise NeuralsurfError(f"{where(path)}: 'frames' is empty")
+    return data
+
+
+def _number(obj: dict, key: str, label: str) -> float | None:
+    value = obj.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise NeuralsurfError(f"{label}: '{key}' must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _resolve_image(root: Path, file_path: object, label: str) -> Path:
+    if not isinstance(file_path, str) or not file_path:
+        raise NeuralsurfError(f"{label}: 'file_path' must be a non-empty string")
+    p = (root / file_path).resolve()
+    if p.suffix and p.is_file():
+        return p
+    for suffix in IMAGE_SUFFIXES:
+        candidate = p.with_name(p.name + suffix)
+        if candidate.is_file():
+            return candidate
+    return p
+
+
+def _intrinsics(
+    top: dict, frame: dict, label: str, image_path: Path
+) -> tuple[np.ndarray, int, int, np.ndarray]:
+    def get(key: str) -> float | None:
+        v = _number(frame, key, label)
+        return v if v is not None else _number(top, key, label)
+
+    w, h = get("w"), get("h")
+    if w is None or h is None:
+        arr = read_image(image_path, label)
+        h, w = arr.shape[:2]
+    fx, fy = get("fl_x"), get("fl_y")
+    angle_x, angle_y = get("camera_angle_x"), get("camera_angle_y")
+    if fx is None and angle_x is not None:
+        fx = 0.5 * w / math.tan(0.5 * angle_x)
+    if fy is None and angle_y is not None:
+        fy = 0.5 * h / math.tan(0.5 * angle_y)
+    if fx is None and fy is None:
+        raise NeuralsurfError(f"{label}: no focal length ('fl_x' or 'camera_angle_x')")
+    fx = fy if fx is None else fx
+    fy = fx if fy is None else fy
+    if fx <= 0 or fy <= 0:
+        raise NeuralsurfError(f"{label}: focal length must be positive, got {fx}, {fy}")
+    cx, cy = get("cx"), get("cy")
+    cx = w / 2 if cx is None else cx
+    cy = h / 2 if cy is None else cy
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    dist = np.array([get(k) or 0.0 for k in ("k1", "k2", "k3", "k4", "p1", "p2")])
+    return K, int(round(w)), int(round(h)), dist
+
+
+def load(path: Path) -> Capture:
+    """Load a transforms capture from a folder (or a single ``.json`` file)."""
+    if path.is_file():
+        files = {"all": path}
+        root = path.parent
+    elif (path / SPLIT_FILES["train"]).is_file():
+        root = path
+        files = {s: path / f for s, f in SPLIT_FILES.items() if (path / f).is_file()}
+        if "test" not in files and "val" in files:
+            files["test"] = files.pop("val")
+        files.pop("val", None)
+    else:
+        root = path
+        files = {"all": path / "transforms.json"}
+
+    names, paths, Ks, c2ws, dists, labels = [], [], [], [], [], []
+    splits: dict[str, list[int]] = {}
+    sizes: set[tuple[int, int]] = set()
+    notes: list[str] = []
+    for split, file in files.items():
+        data = _read_json(file)
+        start = len(names)
+        for i, frame in enumerate(data["frames"]):
+            label = f"frame {i} of {file.name}"
+            if not isinstance(frame, dict):
+                raise NeuralsurfError(f"{where(file)}: {label} is not an object")
+            image_path = _resolve_image(root, frame.get("file_path"), f"{file}: {label}")
+            try:
+                m = np.asarray(frame.get("transform_matrix"), dtype=np.float64)
+            except (TypeError, ValueError):
+                m = np.zeros(0)
+            if m.shape == (3, 4):
+                m = np.vstack([m, [0, 0, 0, 1]])
+            if m.shape != (4, 4):
+                raise NeuralsurfError(
+                    f"{where(file)}: {label} needs a 4x4 'transform_matrix', got shape {m.shape}"
+                )
+            K, w, h, dist = _intrinsics(data, frame, f"{where(file)}: {label}", image_path)
+            sizes.add((w, h))
+            names.append(Path(str(frame["file_path"])).name if split == "all"
+                         else f"{split}/{Path(str(frame['file_path'])).name}")
+            paths.append(image_path)
+            Ks.append(K)
+            c2ws.append(opengl_to_opencv(m))
+            dists.append(dist)
+            labels.append(label)
+        if split != "all":
+            splits[split] = list(range(start, len(names)))
+        if "aabb_scale" in data:
+            notes.append(
+                f"aabb_scale {data['aabb_scale']}: the scene extends past the region of "
+                "interest (unbounded background)"
+            )
+    if len(sizes) > 1:
+        raise NeuralsurfError(
+            f"{where(root)}: images of different sizes ({sorted(sizes)}) are not supported"
+        )
+    (w, h), = sizes
+    dist = np.stack(dists)
+    return Capture(
+        format="transforms",
+        root=root,
+        source=", ".join(f.name for f in files.values()),
+        names=names,
+        image_paths=paths,
+        K=np.stack(Ks),
+        c2w=np.stack(c2ws),
+        width=w,
+        height=h,
+        distortion=dist if np.any(dist != 0) else None,
+        splits=splits or None,
+        frame_labels=labels,
+        notes=sorted(set(notes)),
+    )
