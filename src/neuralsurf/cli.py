@@ -9,10 +9,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from neuralsurf.commands import info
+from neuralsurf.commands import fit, info, mesh
 from neuralsurf.errors import NeuralsurfError
 
-COMMANDS = (info,)
+COMMANDS = (info, fit, mesh)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,13 +21,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def add_scene_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every command that loads a capture."""
-    p.add_argument("--format", default="auto",
-                   choices=["auto", "transforms", "neus", "colmap", "synthetic"])
+    p.add_argument(
+        "--format", default="auto", choices=["auto", "transforms", "neus", "colmap", "synthetic"]
+    )
     p.add_argument("--downscale", type=int, default=1, help="integer image downscale factor")
-    p.add_argument("--holdout-every", type=int, default=8,
-                   help="formats without splits hold out every N-th view for 'test' (default 8)")
-    p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="bounding-sphere centre in world units (default: estimated)")
+    p.add_argument(
+        "--holdout-every",
+        type=int,
+        default=8,
+        help="formats without splits hold out every N-th view for 'test' (default 8)",
+    )
+    p.add_argument(
+        "--center",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="bounding-sphere centre in world units (default: estimated)",
+    )
     p.add_argument("--radius", type=float, help="bounding-sphere radius in world units")
 
 
@@ -47,17 +57,19 @@ def describe(scene: Scene) -> list[str]:
         if z[0] <= 0 or not (0 <= u < scene.width and 0 <= v < scene.height):
             missing.append(name)
     if missing:
-        warnings.append(
-            f"{len(missing)} view(s) do not see the sphere's centre: {missing[:5]}"
-        )
+        warnings.append(f"{len(missing)} view(s) do not see the sphere's centre: {missing[:5]}")
     return warnings
 
 
 def run(args: argparse.Namespace) -> int:
     capture = load_capture(args.path, args.format)
-    kwargs = dict(downscale=args.downscale, holdout_every=args.holdout_every,
-                  center=tuple(args.center) if args.center else None, radius=args.radius,
-                  check_images=False)
+    kwargs = dict(
+        downscale=args.downscale,
+        holdout_every=args.holdout_every,
+        center=tuple(args.center) if args.center else None,
+        radius=args.radius,
+        check_images=False,
+    )
     scenes = {s: build_scene(capture, split=s, **kwargs) for s in ("train", "test")}
     train = scenes["train"]
     K = capture.K
@@ -68,15 +80,22 @@ def run(args: argparse.Namespace) -> int:
         f"views          {len(capture.names)} total: {len(train)} train, "
         f"{len(scenes['test'])} test — {train.split_rule}",
         f"resolution     {capture.width}x{capture.height}"
-        + (f" -> {train.width}x{train.height} (downscale {args.downscale})"
-           if args.downscale > 1 else ""),
+        + (
+            f" -> {train.width}x{train.height} (downscale {args.downscale})"
+            if args.downscale > 1
+            else ""
+        ),
         f"focal (px)     fx {np.median(K[:, 0, 0]):.2f}, fy {np.median(K[:, 1, 1]):.2f} (median"
         f" at full resolution; range {K[:, 0, 0].min():.2f}-{K[:, 0, 0].max():.2f})",
         f"principal pt   cx {np.median(K[:, 0, 2]):.2f}, cy {np.median(K[:, 1, 2]):.2f}",
         "distortion     "
-        + ("none" if capture.distortion is None else
-           "k1 k2 k3 k4 p1 p2 = " + " ".join(f"{v:.6g}" for v in capture.distortion[0])
-           + " (modelled in ray generation)"),
+        + (
+            "none"
+            if capture.distortion is None
+            else "k1 k2 k3 k4 p1 p2 = "
+            + " ".join(f"{v:.6g}" for v in capture.distortion[0])
+            + " (modelled in ray generation)"
+        ),
         f"masks          {'yes' if train.has_masks else 'no'}",
         f"background     {'known colour ' + str(train.background) if train.background else 'scenery (unbounded)'}",
         f"normalisation  {norm.rule}: {norm.detail}",
@@ -84,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
         f"radius {norm.radius:.4g} (world units)",
     ]
     cam_dist = train.c2w[:, :3, 3].norm(dim=-1)
-    lines.append(f"cameras        distance to centre {cam_dist.min():.3g}-{cam_dist.max():.3g}"
-                 " sphere radii")
+    lines.append(
+        f"cameras        distance to centre {cam_dist.min():.3g}-{cam_dist.max():.3g} sphere radii"
+    )
     for note in capture.notes:
         lines.append(f"note           {note}")
     for w in describe(train) + describe(scenes["test"]):

@@ -71,6 +71,11 @@ def load_scene(
         raise NeuralsurfError(f"unknown split '{split}' (expected train, test or all)")
     capture = load_capture(path, format)
     return build_scene(
-        capture, split=split, downscale=downscale, holdout_every=holdout_every,
-        center=center, radius=radius, streaming=streaming,
+        capture,
+        split=split,
+        downscale=downscale,
+        holdout_every=holdout_every,
+        center=center,
+        radius=radius,
+        streaming=streaming,
     )

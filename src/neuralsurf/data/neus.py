@@ -49,7 +49,9 @@ def load(path: Path) -> Capture:
     cam_file = next(path / f for f in CAMERA_FILES if (path / f).is_file())
     image_dir = next((path / d for d in IMAGE_DIRS if (path / d).is_dir()), None)
     if image_dir is None:
-        raise NeuralsurfError(f"{where(path)}: no 'image/' or 'images/' folder beside {cam_file.name}")
+        raise NeuralsurfError(
+            f"{where(path)}: no 'image/' or 'images/' folder beside {cam_file.name}"
+        )
     images = _list_images(image_dir)
     if not images:
         raise NeuralsurfError(f"{where(image_dir)}: no images (.png/.jpg) in the folder")

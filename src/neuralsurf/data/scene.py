@@ -152,9 +152,7 @@ class Scene:
         return points @ m[:3, :3].T + m[:3, 3]
 
 
-def select_split(
-    capture: Capture, split: Split, holdout_every: int
-) -> tuple[list[int], str]:
+def select_split(capture: Capture, split: Split, holdout_every: int) -> tuple[list[int], str]:
     """Indices of the frames in ``split`` and a description of the rule used."""
     n = len(capture.names)
     if split == "all":

@@ -19,8 +19,11 @@ from neuralsurf.data.images import read_image
 from neuralsurf.data.scene import Capture
 from neuralsurf.errors import NeuralsurfError, where
 
-SPLIT_FILES = {"train": "transforms_train.json", "val": "transforms_val.json",
-               "test": "transforms_test.json"}
+SPLIT_FILES = {
+    "train": "transforms_train.json",
+    "val": "transforms_val.json",
+    "test": "transforms_test.json",
+}
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG", ".exr")
 
 
@@ -141,8 +144,11 @@ def load(path: Path) -> Capture:
                 )
             K, w, h, dist = _intrinsics(data, frame, f"{where(file)}: {label}", image_path)
             sizes.add((w, h))
-            names.append(Path(str(frame["file_path"])).name if split == "all"
-                         else f"{split}/{Path(str(frame['file_path'])).name}")
+            names.append(
+                Path(str(frame["file_path"])).name
+                if split == "all"
+                else f"{split}/{Path(str(frame['file_path'])).name}"
+            )
             paths.append(image_path)
             Ks.append(K)
             c2ws.append(opengl_to_opencv(m))
@@ -159,7 +165,7 @@ def load(path: Path) -> Capture:
         raise NeuralsurfError(
             f"{where(root)}: images of different sizes ({sorted(sizes)}) are not supported"
         )
-    (w, h), = sizes
+    ((w, h),) = sizes
     dist = np.stack(dists)
     return Capture(
         format="transforms",

@@ -1,0 +1,104 @@
+"""``neuralsurf fit DATA --output RUN``: train a neural surface and write its mesh."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from neuralsurf.commands.info import add_scene_options
+from neuralsurf.commands.mesh import run_mesh
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.mesh import save_mesh
+from neuralsurf.train.config import apply_overrides
+from neuralsurf.train.presets import PRESETS, preset
+from neuralsurf.train.run import open_run
+from neuralsurf.train.trainer import DataSpec, Trainer
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="train a neural surface on a capture")
+    p.add_argument(
+        "data",
+        nargs="?",
+        help="capture folder, transforms .json, or synthetic:NAME (not needed with --resume)",
+    )
+    p.add_argument("--output", "-o", required=True, help="run folder")
+    p.add_argument(
+        "--preset",
+        default="neuralangelo-fast",
+        choices=list(PRESETS),
+        help="settings to start from (default: neuralangelo-fast)",
+    )
+    p.add_argument("--iterations", type=int, help="training steps (schedules scale with it)")
+    p.add_argument("--minutes", type=float, help="stop cleanly after this much training time")
+    p.add_argument("--resume", action="store_true", help="continue the run in --output")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override any setting, e.g. --set model.sdf.grid.levels=12 "
+        "(see RUN/config.json for the names)",
+    )
+    p.add_argument("--no-mesh", action="store_true", help="do not write RUN/mesh.ply at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_scene_options(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    run_dir = Path(args.output)
+    if args.minutes is not None and args.minutes <= 0:
+        raise NeuralsurfError(f"--minutes must be positive, got {args.minutes}")
+    if args.resume:
+        trainer = Trainer(preset(args.preset), DataSpec(args.data or ""), run_dir, resume=True)
+        if args.iterations:
+            trainer.cfg.schedule.iterations = args.iterations
+    else:
+        if not args.data:
+            raise NeuralsurfError("fit needs a DATA path (or --resume with an existing run)")
+        cfg = apply_overrides(preset(args.preset), args.set)
+        cfg.downscale = args.downscale
+        if args.iterations is not None:
+            if args.iterations <= 0:
+                raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
+            cfg.schedule.iterations = args.iterations
+        if args.device:
+            cfg.device = args.device
+        data = DataSpec(
+            args.data,
+            args.format,
+            args.holdout_every,
+            tuple(args.center) if args.center else None,
+            args.radius,
+        )
+        trainer = Trainer(cfg, data, run_dir)
+    summary = trainer.fit(minutes=args.minutes, progress=not args.quiet)
+    last = summary["last"]
+    print(
+        f"{summary['reason']} at step {summary['step']} after {summary['elapsed_s']:.0f} s"
+        + (
+            f": loss {last['loss']:.4f}, psnr {last['psnr']:.2f} dB, {last['it_per_s']:.2f} it/s"
+            if last
+            else ""
+        )
+    )
+    if summary["interrupted"]:
+        print(f"checkpoint saved; continue with: neuralsurf fit --resume --output {run_dir}")
+        return 130
+    if not args.no_mesh and trainer.cfg.mesh_resolution > 0:
+        r = open_run(run_dir, trainer.cfg.device)
+        mesh = run_mesh(
+            r,
+            trainer.cfg.mesh_resolution,
+            trainer.cfg.mesh_block,
+            colors=True,
+            keep_largest=False,
+            progress=not args.quiet,
+        )
+        save_mesh(mesh, run_dir / "mesh.ply")
+        print(
+            f"wrote {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces"
+        )
+    return 0

@@ -1,0 +1,312 @@
+"""Surface metrics: exact point-to-mesh distance, Chamfer distance and F-score, view culling."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from neuralsurf.data.cameras import project
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.mesh.extract import Mesh
+from neuralsurf.mesh.io import PointCloud
+
+# Point-triangle pairs evaluated at once: bounds the temporaries to ~100 MB.
+PAIRS = 1 << 18
+FIRST_K = 8
+
+
+def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", x, y)
+
+
+def _segment_dist2(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    den = _dot(ab, ab)
+    t = np.clip(_dot(p - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return _dot(d, d)
+
+
+def closest_point_on_triangle(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Closest points (M, 3) on triangles (a, b, c) to points p, all (M, 3) float64.
+
+    Ericson, Real-Time Collision Detection, 5.1.5: classify p against the Voronoi regions of
+    the vertices, then the edges, then the face. Degenerate triangles (zero area) that reach
+    the face region are handled as their three edges.
+    """
+    ab, ac = b - a, c - a
+    ap, bp, cp = p - a, p - b, p - c
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+
+    def ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+        return num / np.where(den != 0, den, 1.0)
+
+    denom = va + vb + vc
+    e_bc = ratio(d4 - d3, (d4 - d3) + (d5 - d6))
+    regions = [
+        (d1 <= 0) & (d2 <= 0),  # vertex A
+        (d3 >= 0) & (d4 <= d3),  # vertex B
+        (vc <= 0) & (d1 >= 0) & (d3 <= 0),  # edge AB
+        (d6 >= 0) & (d5 <= d6),  # vertex C
+        (vb <= 0) & (d2 >= 0) & (d6 <= 0),  # edge AC
+        (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),  # edge BC
+    ]
+    v = np.select(regions, [0.0, 1.0, ratio(d1, d1 - d3), 0.0, 0.0, 1.0 - e_bc], ratio(vb, denom))
+    w = np.select(regions, [0.0, 0.0, 0.0, 1.0, ratio(d2, d2 - d6), e_bc], ratio(vc, denom))
+    q = a + v[..., None] * ab + w[..., None] * ac
+    bad = ~np.any(regions, axis=0) & ~(denom > 0)
+    if np.any(bad):
+        q[bad] = _closest_on_edges(p[bad], a[bad], b[bad], c[bad])
+    return q
+
+
+def _closest_on_edges(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    best = np.full(len(p), np.inf)
+    q = np.empty_like(p)
+    for s, e in ((a, b), (b, c), (c, a)):
+        se = e - s
+        den = _dot(se, se)
+        t = np.clip(_dot(p - s, se) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        x = s + t[:, None] * se
+        d = _dot(p - x, p - x)
+        better = d < best
+        best[better] = d[better]
+        q[better] = x[better]
+    return q
+
+
+def triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Distances (M,) from points p (M, 3) to triangles tri (M, 3, 3)."""
+    q = closest_point_on_triangle(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    return np.sqrt(_dot(p - q, p - q))
+
+
+def _search_group(
+    points: np.ndarray,
+    best: np.ndarray,
+    tri: np.ndarray,
+    radius: float,
+    upper_bound: float,
+) -> None:
+    """Lower ``best`` (P,) to the distance to the nearest triangle of tri (T, 3, 3), exactly.
+
+    Nearest centroids are visited in order, doubling k; a point is done once its k-th nearest
+    centroid is farther than best + radius, since a triangle lies within ``radius`` of its
+    centroid, so |p - centroid| <= dist(p, triangle) + radius.
+    """
+    tree = cKDTree(tri.mean(1))
+    n = len(tri)
+    todo = np.arange(len(points))
+    k_done, k = 0, min(FIRST_K, n)
+    while todo.size:
+        step = max(1, PAIRS // k)
+        left = []
+        for s in range(0, todo.size, step):
+            ids = todo[s : s + step]
+            dc, it = tree.query(points[ids], k=k, workers=-1)
+            dc, it = dc.reshape(len(ids), k), it.reshape(len(ids), k)
+            new = it[:, k_done:]
+            p = np.repeat(points[ids], new.shape[1], axis=0)
+            d = triangle_distance(p, tri[new.reshape(-1)]).reshape(new.shape)
+            best[ids] = np.minimum(best[ids], d.min(1))
+            if k < n:
+                bound = np.minimum(best[ids], upper_bound) + radius
+                left.append(ids[dc[:, -1] <= bound * (1 + 1e-9) + 1e-12])
+        if k == n or not left:
+            break
+        todo = np.concatenate(left)
+        k_done, k = k, min(2 * k, n)
+
+
+def point_to_mesh_distance(
+    points: np.ndarray, mesh: Mesh, upper_bound: float | None = None
+) -> np.ndarray:
+    """Exact Euclidean distance (P,) from points (P, 3) to the triangles of ``mesh``.
+
+    Triangles are grouped by their centroid-to-vertex radius (each group's radii within a
+    factor 4) so a few large triangles do not widen every point's search; each group is
+    searched with a k-d tree over centroids (see ``_search_group``). With ``upper_bound``,
+    distances up to it are exact and larger ones are only guaranteed to exceed it.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(mesh.faces) == 0:
+        raise NeuralsurfError("cannot measure distances to a mesh with no faces")
+    tri = mesh.vertices[mesh.faces]
+    radius = np.linalg.norm(tri - tri.mean(1, keepdims=True), axis=2).max(1)
+    floor = max(float(radius.max()) * 1e-6, 1e-300)
+    group = np.floor(np.log(np.maximum(radius, floor)) / np.log(4.0)).astype(np.int64)
+    best = np.full(len(points), np.inf)
+    ub = math.inf if upper_bound is None else float(upper_bound)
+    for g in np.unique(group):
+        sel = group == g
+        _search_group(points, best, tri[sel], float(radius[sel].max()), ub)
+    return best
+
+
+def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
+    """n points (n, 3) uniformly distributed over the mesh's area."""
+    tri = mesh.vertices[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise NeuralsurfError("cannot sample a mesh with zero surface area")
+    rng = np.random.default_rng(seed)
+    face = np.minimum(np.searchsorted(np.cumsum(area) / total, rng.random(n)), len(area) - 1)
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[face]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
+@dataclass
+class GeometryMetrics:
+    """Surface metrics of a predicted mesh against a ground truth, in the meshes' units."""
+
+    accuracy: float
+    """Mean distance from predicted-surface samples to the ground truth."""
+    completeness: float
+    """Mean distance from ground-truth samples (or GT points) to the predicted mesh."""
+    chamfer: float
+    """(accuracy + completeness) / 2."""
+    precision: float
+    """Fraction of predicted samples within tau of the ground truth."""
+    recall: float
+    """Fraction of ground-truth samples within tau of the prediction."""
+    fscore: float
+    """Harmonic mean of precision and recall (0 when both are 0)."""
+    tau: float
+    max_dist: float | None
+    n_pred: int
+    """Predicted samples evaluated (after culling)."""
+    n_gt: int
+    """Ground-truth samples evaluated (after culling)."""
+    n_pred_excluded: int
+    """Predicted samples farther than max_dist, left out of accuracy."""
+    n_gt_excluded: int
+    """Ground-truth samples farther than max_dist, left out of completeness."""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mean_within(d: np.ndarray, max_dist: float | None, what: str) -> tuple[float, int]:
+    if max_dist is None:
+        return float(d.mean()), 0
+    kept = d[d <= max_dist]
+    if kept.size == 0:
+        raise NeuralsurfError(
+            f"every {what} sample is farther than max_dist={max_dist} from the other surface: "
+            "are both meshes in the same coordinates and units?"
+        )
+    return float(kept.mean()), int(d.size - kept.size)
+
+
+def evaluate_geometry(
+    pred: Mesh,
+    gt: Mesh | PointCloud | np.ndarray,
+    tau: float = 0.01,
+    samples: int = 200_000,
+    max_dist: float | None = None,
+    seed: int = 0,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> GeometryMetrics:
+    """Accuracy, completeness, Chamfer distance and F-score at ``tau`` of ``pred`` against ``gt``.
+
+    ``samples`` points are drawn area-uniformly on each mesh; pred->gt distances are exact
+    point-to-triangle distances, or nearest-GT-point distances when ``gt`` is a point cloud
+    ((P, 3) array or :class:`PointCloud`), whose points are then used directly as the GT
+    samples (a seeded random subset of ``samples`` of them when there are more).
+    ``keep(points (P, 3)) -> (P,) bool`` drops samples of both surfaces before measuring (e.g.
+    parts no camera saw). With ``max_dist`` (DTU style), distances above it are left out of
+    accuracy and completeness (outliers and missing regions stop dominating the means);
+    precision and recall always count every sample, a far one being a miss.
+    """
+    if len(pred.faces) == 0:
+        raise NeuralsurfError("the predicted mesh has no faces")
+    rng = np.random.default_rng(seed)
+    pred_pts = sample_surface(pred, samples, int(rng.integers(2**32)))
+    if isinstance(gt, Mesh):
+        gt_pts = sample_surface(gt, samples, int(rng.integers(2**32)))
+    else:
+        gt_pts = gt.points if isinstance(gt, PointCloud) else np.asarray(gt, np.float64)
+        if len(gt_pts) > samples:
+            gt_pts = gt_pts[rng.choice(len(gt_pts), samples, replace=False)]
+    if keep is not None:
+        pred_pts, gt_pts = pred_pts[keep(pred_pts)], gt_pts[keep(gt_pts)]
+    for pts, what in ((pred_pts, "predicted"), (gt_pts, "ground-truth")):
+        if len(pts) == 0:
+            raise NeuralsurfError(f"no {what} surface samples left to evaluate after culling")
+    if isinstance(gt, Mesh):
+        d_pred = point_to_mesh_distance(pred_pts, gt, max_dist)
+    else:
+        d_pred = cKDTree(gt_pts).query(pred_pts, workers=-1)[0]
+    d_gt = point_to_mesh_distance(gt_pts, pred, max_dist)
+    accuracy, pred_out = _mean_within(d_pred, max_dist, "predicted")
+    completeness, gt_out = _mean_within(d_gt, max_dist, "ground-truth")
+    precision = float(np.mean(d_pred < tau))
+    recall = float(np.mean(d_gt < tau))
+    fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return GeometryMetrics(
+        accuracy=accuracy,
+        completeness=completeness,
+        chamfer=0.5 * (accuracy + completeness),
+        precision=precision,
+        recall=recall,
+        fscore=fscore,
+        tau=float(tau),
+        max_dist=None if max_dist is None else float(max_dist),
+        n_pred=len(pred_pts),
+        n_gt=len(gt_pts),
+        n_pred_excluded=pred_out,
+        n_gt_excluded=gt_out,
+    )
+
+
+def cull_points(
+    points: np.ndarray,
+    K: np.ndarray | torch.Tensor,
+    c2w: np.ndarray | torch.Tensor,
+    width: int,
+    height: int,
+    masks: np.ndarray | torch.Tensor | None = None,
+    distortion: np.ndarray | torch.Tensor | None = None,
+) -> np.ndarray:
+    """Which points (P, 3) the cameras saw: (P,) bool.
+
+    K: (N, 3, 3) pixel intrinsics; c2w: (N, 4, 4) OpenCV camera-to-world, in the points'
+    frame; masks: (N, H, W) bool; distortion: (N, 6) as in :func:`project`. A point is kept
+    when it is in front of at least one camera and inside its image; with masks it must also
+    fall inside the mask of *every* view whose image it is in (the visual hull: a silhouette
+    mask covers the object in every view, so a surface point on the background of any view
+    is not part of the object). Occlusion is not tested.
+    """
+    pts = torch.as_tensor(np.asarray(points), dtype=torch.float64).reshape(-1, 3)
+    K = torch.as_tensor(K, dtype=torch.float64)
+    c2w = torch.as_tensor(c2w, dtype=torch.float64)
+    seen = torch.zeros(len(pts), dtype=torch.bool)
+    off_mask = torch.zeros(len(pts), dtype=torch.bool)
+    for i in range(len(K)):
+        dist = None if distortion is None else torch.as_tensor(distortion[i], dtype=torch.float64)
+        uv, z = project(pts, K[i], c2w[i], dist)
+        u, v = uv[:, 0], uv[:, 1]
+        inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        seen |= inside
+        if masks is not None:
+            m = torch.as_tensor(np.asarray(masks[i]), dtype=torch.bool)
+            col = u[inside].long().clamp(0, width - 1)
+            row = v[inside].long().clamp(0, height - 1)
+            off_mask[inside] |= ~m[row, col]
+    return (seen & ~off_mask).numpy()

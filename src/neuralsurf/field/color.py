@@ -1,0 +1,90 @@
+"""The colour network: (x, normal, view direction in SH, SDF feature, appearance) -> rgb."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class ColorConfig:
+    """Settings of the colour network."""
+
+    hidden: int = 256
+    """Width of the hidden layers."""
+    layers: int = 4
+    """Number of hidden layers (official: 4)."""
+    sh_degree: int = 3
+    """View directions are encoded with real spherical harmonics of bands 0..sh_degree."""
+    appearance_dim: int = 0
+    """Size of the per-image appearance embedding (official: 8 where lighting varies; 0 = off)."""
+
+
+def spherical_harmonics(d: torch.Tensor, degree: int) -> torch.Tensor:
+    """Real SH basis of bands 0..degree (degree <= 3) at unit directions d: (P, 3) -> (P, (degree+1)^2)."""
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, 0.28209479177387814)]
+    if degree >= 1:
+        out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out += [
+            1.0925484305920792 * x * y,
+            -1.0925484305920792 * y * z,
+            0.94617469575755997 * zz - 0.31539156525251999,
+            -1.0925484305920792 * x * z,
+            0.54627421529603959 * (xx - yy),
+        ]
+    if degree >= 3:
+        out += [
+            0.59004358992664352 * y * (-3.0 * xx + yy),
+            2.8906114426405538 * x * y * z,
+            0.45704579946446572 * y * (1.0 - 5.0 * zz),
+            0.3731763325901154 * z * (5.0 * zz - 3.0),
+            0.45704579946446572 * x * (1.0 - 5.0 * zz),
+            1.4453057213202769 * z * (xx - yy),
+            0.59004358992664352 * x * (-xx + 3.0 * yy),
+        ]
+    if degree > 3:
+        raise ValueError("spherical harmonics are implemented up to degree 3")
+    return torch.stack(out, -1)
+
+
+class ColorNetwork(nn.Module):
+    """``forward(x, normal, view_dir, feature, appearance=None) -> rgb (P, 3)`` in [0, 1]."""
+
+    def __init__(self, cfg: ColorConfig, feature_dim: int, n_images: int):
+        super().__init__()
+        self.cfg = cfg
+        in_dim = 3 + 3 + (cfg.sh_degree + 1) ** 2 + feature_dim + cfg.appearance_dim
+        dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            layers.append(nn.Linear(a, b))
+            if i < len(dims) - 2:
+                layers.append(nn.ReLU())
+        self.mlp = nn.Sequential(*layers)
+        self.appearance = (
+            nn.Embedding(n_images, cfg.appearance_dim) if cfg.appearance_dim > 0 else None
+        )
+        if self.appearance is not None:
+            nn.init.zeros_(self.appearance.weight)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        normal: torch.Tensor,
+        view_dir: torch.Tensor,
+        feature: torch.Tensor,
+        image_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        parts = [x, normal, spherical_harmonics(view_dir, self.cfg.sh_degree), feature]
+        if self.appearance is not None:
+            if image_index is None:  # novel views and mesh colours: the mean appearance
+                code = self.appearance.weight.mean(0, keepdim=True).expand(x.shape[0], -1)
+            else:
+                code = self.appearance(image_index)
+            parts.append(code)
+        return torch.sigmoid(self.mlp(torch.cat(parts, -1)))

@@ -1,0 +1,259 @@
+"""Block-wise marching cubes of a signed distance function, with exact seam welding.
+
+The grid has ``resolution`` samples per axis over ``bounds`` (``resolution - 1`` cells). It is
+cut into blocks of ``block`` cells; neighbouring blocks share their boundary plane of samples,
+and every sample's coordinate is computed from its *global* integer index, so a shared face is
+evaluated at bit-identical points in both blocks. Each marching-cubes vertex lies on a grid
+edge; it is keyed by that edge's global identity (lower sample, axis), or by a grid sample when
+it falls on one, and its position is recomputed from the global index and the two sample
+values. Vertices with equal keys are merged, so the mesh has no duplicate vertices and no
+cracks at block seams, and the result does not depend on ``block``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mcubes
+import numpy as np
+import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from tqdm import tqdm
+
+from neuralsurf.errors import NeuralsurfError
+
+SdfFn = Callable[[torch.Tensor], torch.Tensor]
+ColorFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor | np.ndarray]
+Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+CHUNK = 1 << 18
+# A vertex whose interpolation parameter is this close to an edge end is snapped onto that
+# grid sample, so that every edge meeting there produces the same key. Far above the rounding
+# of ``index + t`` for any practical resolution, so keys never depend on the block layout.
+SNAP = 1e-9
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh. vertices: (V, 3) float64; faces: (F, 3) int64, counter-clockwise seen
+    from outside; colors: (V, 3) uint8 or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.asarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        if self.colors is not None:
+            self.colors = np.asarray(self.colors, dtype=np.uint8).reshape(-1, 3)
+
+
+def _grid(bounds: Bounds, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.asarray(bounds[0], dtype=np.float64)
+    hi = np.asarray(bounds[1], dtype=np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise NeuralsurfError(
+            f"mesh bounds must be (min xyz, max xyz) with max > min, got {bounds}"
+        )
+    if resolution < 2:
+        raise NeuralsurfError(f"mesh resolution must be at least 2, got {resolution}")
+    return lo, (hi - lo) / (resolution - 1)
+
+
+def _evaluate(fn: SdfFn, points: np.ndarray, device: torch.device) -> np.ndarray:
+    """fn at points (P, 3) float32, in chunks of CHUNK; returns (P,) float64."""
+    out = np.empty(len(points), dtype=np.float64)
+    with torch.no_grad():
+        for s in range(0, len(points), CHUNK):
+            x = torch.from_numpy(points[s : s + CHUNK]).to(device)
+            v = fn(x).reshape(-1)
+            if v.numel() != len(x):
+                raise ValueError(f"sdf_fn returned {v.numel()} values for {len(x)} points")
+            out[s : s + len(x)] = v.detach().double().cpu().numpy()
+    return out
+
+
+def _block_mesh(
+    vals: np.ndarray, start: np.ndarray, resolution: int, level: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Marching cubes of one block's values (m0, m1, m2) whose sample (0, 0, 0) is the global
+    sample ``start``. Returns vertex keys (V,), positions in global index units (V, 3) and
+    faces (F, 3) into them."""
+    v, f = mcubes.marching_cubes(vals, level)
+    if len(f) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    lower = np.floor(v).astype(np.int64)
+    frac = v - lower
+    axis = frac.argmax(1)
+    on_edge = frac.max(1) > 0
+    upper = lower.copy()
+    upper[np.arange(len(v)), axis] += on_edge
+    f0 = vals[lower[:, 0], lower[:, 1], lower[:, 2]]
+    f1 = vals[upper[:, 0], upper[:, 1], upper[:, 2]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(on_edge, (level - f0) / (f1 - f0), 0.0)
+    t = np.nan_to_num(t, nan=0.0)
+    at_upper = on_edge & (t >= 1 - SNAP)
+    at_sample = ~on_edge | (t <= SNAP) | at_upper
+    sample = np.where(at_upper[:, None], upper, lower) + start
+    code = np.where(at_sample, 3, axis)
+    t = np.where(at_sample, 0.0, t)
+    sid = (sample[:, 0] * resolution + sample[:, 1]) * resolution + sample[:, 2]
+    keys = sid * 4 + code
+    pos = sample.astype(np.float64)
+    pos[np.arange(len(v)), axis] += t
+    # PyMCubes winds faces clockwise seen from the side of larger values (outside for an SDF).
+    return keys, pos, f[:, [0, 2, 1]].astype(np.int64)
+
+
+def _weld(keys: list[np.ndarray], pos: list[np.ndarray], faces: list[np.ndarray]) -> Mesh:
+    if not faces:
+        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    offsets = np.cumsum([0] + [len(k) for k in keys[:-1]])
+    all_keys = np.concatenate(keys)
+    all_pos = np.concatenate(pos)
+    all_faces = np.concatenate([f + o for f, o in zip(faces, offsets, strict=True)])
+    _, first, inverse = np.unique(all_keys, return_index=True, return_inverse=True)
+    return _clean(all_pos[first], inverse.reshape(-1)[all_faces])
+
+
+def _clean(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> Mesh:
+    """Drop faces with a repeated vertex or zero area, then vertices no face uses."""
+    repeated = (
+        (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    )
+    tri = vertices[faces]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return _compact(vertices, faces[~repeated & (area2 > 0)], colors)
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> Mesh:
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return Mesh(vertices[used], remap[faces], None if colors is None else colors[used])
+
+
+def sdf_normals(
+    sdf_fn: SdfFn, points: np.ndarray, h: float, device: torch.device | str = "cpu"
+) -> np.ndarray:
+    """Unit SDF gradients at points (P, 3) by central differences with step h: (P, 3)."""
+    offsets = np.concatenate([np.eye(3), -np.eye(3)]) * h
+    grad = np.empty((len(points), 3))
+    step = max(1, CHUNK // 6)
+    for s in range(0, len(points), step):
+        p = points[s : s + step]
+        probe = (p[:, None, :] + offsets[None]).reshape(-1, 3).astype(np.float32)
+        v = _evaluate(sdf_fn, probe, torch.device(device)).reshape(-1, 6)
+        grad[s : s + len(p)] = (v[:, :3] - v[:, 3:]) / (2 * h)
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    return grad / np.maximum(norm, 1e-12)
+
+
+def _colors(
+    color_fn: ColorFn, sdf_fn: SdfFn, vertices: np.ndarray, h: float, device: torch.device
+) -> np.ndarray:
+    normals = sdf_normals(sdf_fn, vertices, h, device)
+    out = np.empty((len(vertices), 3), dtype=np.uint8)
+    with torch.no_grad():
+        for s in range(0, len(vertices), CHUNK):
+            p = torch.from_numpy(vertices[s : s + CHUNK].astype(np.float32)).to(device)
+            n = torch.from_numpy(normals[s : s + CHUNK].astype(np.float32)).to(device)
+            c = color_fn(p, n)
+            c = c.detach().float().cpu().numpy() if isinstance(c, torch.Tensor) else np.asarray(c)
+            out[s : s + len(p)] = np.round(np.clip(c.reshape(-1, 3), 0, 1) * 255)
+    return out
+
+
+def extract_mesh(
+    sdf_fn: SdfFn,
+    bounds: Bounds,
+    resolution: int,
+    block: int = 128,
+    color_fn: ColorFn | None = None,
+    level: float = 0.0,
+    progress: bool = True,
+    device: torch.device | str = "cpu",
+) -> Mesh:
+    """Triangle mesh of ``{x : sdf_fn(x) = level}`` inside ``bounds``.
+
+    sdf_fn: (P, 3) float32 tensor on ``device`` -> (P,) tensor, negative inside; it is called
+    under ``torch.no_grad()`` with at most ``min(2**18, (block + 1)**3)`` points at a time.
+    bounds: ((xmin, ymin, zmin), (xmax, ymax, zmax)); resolution: samples per axis of the whole
+    grid; block: cells per axis of one marching-cubes block. color_fn(points (P, 3), normals
+    (P, 3)) -> (P, 3) in [0, 1] gives vertex colours; the normals are unit SDF gradients by
+    central differences with a step of half a grid cell (what a neural colour network is
+    conditioned on, rather than the faceted mesh normals).
+
+    Memory: O((block + 1)**3) floats for one block's samples and values, plus the output mesh
+    (O(surface cells), kept as vertex keys and positions until welding); never
+    O(resolution**3). Blocks whose samples are all on one side of ``level`` are skipped.
+
+    The mesh is oriented outward (towards larger values), has no duplicate vertices and no
+    degenerate faces, and is identical for every ``block``. Seams are exact when ``sdf_fn`` is
+    deterministic per point; a network whose output depends on the batch in its last bits can
+    differ across a seam only where a seam sample is within rounding of ``level``.
+    """
+    lo, step = _grid(bounds, resolution)
+    if block < 1:
+        raise NeuralsurfError(f"mesh block size must be at least 1 cell, got {block}")
+    device = torch.device(device)
+    cells = resolution - 1
+    starts = range(0, cells, block)
+    corners = [(x, y, z) for x in starts for y in starts for z in starts]
+    keys, pos, faces = [], [], []
+    for corner in tqdm(corners, desc="marching cubes", unit="block", disable=not progress):
+        start = np.array(corner, dtype=np.int64)
+        axes = [np.arange(s, min(s + block, cells) + 1) for s in corner]
+        shape = tuple(len(a) for a in axes)
+        coords = [(lo[i] + a * step[i]).astype(np.float32) for i, a in enumerate(axes)]
+        points = np.stack(np.meshgrid(*coords, indexing="ij"), -1).reshape(-1, 3)
+        vals = _evaluate(sdf_fn, points, device).reshape(shape)
+        del points
+        if not np.all(np.isfinite(vals)):
+            raise NeuralsurfError(
+                f"the SDF returned NaN or inf at {np.count_nonzero(~np.isfinite(vals))} grid "
+                f"samples of the block at grid index {corner}"
+            )
+        if vals.min() > level or vals.max() < level:
+            continue
+        k, p, f = _block_mesh(vals, start, resolution, level)
+        if len(f):
+            keys.append(k)
+            pos.append(p)
+            faces.append(f)
+    mesh = _weld(keys, pos, faces)
+    mesh.vertices = lo + mesh.vertices * step
+    if color_fn is not None:
+        mesh.colors = _colors(color_fn, sdf_fn, mesh.vertices, 0.5 * float(step.min()), device)
+    return mesh
+
+
+def keep_largest_component(mesh: Mesh) -> Mesh:
+    """The connected component (faces linked through shared vertices) with the most faces."""
+    if len(mesh.faces) == 0:
+        return mesh
+    f = mesh.faces
+    n = len(mesh.vertices)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    face_label = labels[f[:, 0]]
+    largest = np.bincount(face_label).argmax()
+    return _compact(mesh.vertices, f[face_label == largest], mesh.colors)
+
+
+def transform(mesh: Mesh, matrix: np.ndarray) -> Mesh:
+    """The mesh mapped by a 4x4 affine matrix; faces are flipped when it mirrors, so the mesh
+    stays outward-oriented."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"expected a 4x4 matrix, got shape {m.shape}")
+    vertices = mesh.vertices @ m[:3, :3].T + m[:3, 3]
+    faces = mesh.faces[:, [0, 2, 1]] if np.linalg.det(m[:3, :3]) < 0 else mesh.faces.copy()
+    colors = None if mesh.colors is None else mesh.colors.copy()
+    return Mesh(vertices, faces, colors)

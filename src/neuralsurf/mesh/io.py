@@ -1,0 +1,145 @@
+"""Reading and writing meshes: PLY (binary, own writer), OBJ and GLB (trimesh); atomic saves."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.mesh.extract import Mesh
+
+SAVE_SUFFIXES = (".ply", ".obj", ".glb")
+LOAD_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
+
+
+@dataclass
+class PointCloud:
+    """Points without faces (e.g. a scanned ground truth). points: (P, 3) float64."""
+
+    points: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+
+
+def atomic_write(path: Path | str, data: bytes) -> None:
+    """Write data to path through a temporary file in the same folder and ``os.replace``: the
+    target is either untouched or complete, and nothing is left behind on failure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def ply_bytes(mesh: Mesh) -> bytes:
+    """Binary little-endian PLY: float32 xyz, uchar rgb when coloured, int32 triangle lists."""
+    vtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if mesh.colors is not None:
+        vtype += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    verts = np.empty(len(mesh.vertices), dtype=vtype)
+    for i, name in enumerate("xyz"):
+        verts[name] = mesh.vertices[:, i]
+    if mesh.colors is not None:
+        for i, name in enumerate(("red", "green", "blue")):
+            verts[name] = mesh.colors[:, i]
+    faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    faces["n"] = 3
+    faces["v"] = mesh.faces
+    props = "".join(f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in vtype)
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment written by neuralsurf\n"
+        f"element vertex {len(verts)}\n{props}"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    return header.encode("ascii") + verts.tobytes() + faces.tobytes()
+
+
+def save_mesh(mesh: Mesh, path: Path | str) -> None:
+    """Save as .ply (binary, with vertex colours if present), .obj or .glb, atomically."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    match suffix:
+        case ".ply":
+            data = ply_bytes(mesh)
+        case ".obj" | ".glb":
+            tm = trimesh.Trimesh(
+                mesh.vertices, mesh.faces, vertex_colors=mesh.colors, process=False
+            )
+            data = tm.export(file_type=suffix[1:])
+            data = data.encode() if isinstance(data, str) else data
+        case _:
+            raise NeuralsurfError(
+                f"cannot save mesh {where(path)}: unknown format '{suffix}' "
+                f"(expected {', '.join(SAVE_SUFFIXES)})"
+            )
+    atomic_write(path, data)
+
+
+def _colors(geom: trimesh.Trimesh) -> np.ndarray | None:
+    visual = geom.visual
+    if getattr(visual, "kind", None) != "vertex":
+        return None
+    colors = np.asarray(visual.vertex_colors)
+    return colors[:, :3].astype(np.uint8) if len(colors) == len(geom.vertices) else None
+
+
+def load_geometry(path: Path | str) -> Mesh | PointCloud:
+    """A mesh, or a point cloud when the file has vertices but no faces (ply/obj/glb/off/stl).
+
+    Multi-part files (glTF scenes) are flattened with their node transforms applied.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise NeuralsurfError(f"mesh {where(path)} does not exist")
+    if not path.is_file():
+        raise NeuralsurfError(f"mesh {where(path)} is not a file")
+    if path.suffix.lower() not in LOAD_SUFFIXES:
+        raise NeuralsurfError(
+            f"cannot read mesh {where(path)}: unknown format '{path.suffix}' "
+            f"(expected {', '.join(LOAD_SUFFIXES)})"
+        )
+    try:
+        geom = trimesh.load(path, process=False)
+        if isinstance(geom, trimesh.Scene):
+            parts = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh | trimesh.PointCloud)]
+            meshes = [g for g in parts if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+            if meshes:
+                geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+            elif parts:
+                geom = trimesh.PointCloud(np.concatenate([np.asarray(g.vertices) for g in parts]))
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise NeuralsurfError(f"cannot read mesh {where(path)}: {exc}") from None
+    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    if len(vertices) == 0:
+        raise NeuralsurfError(f"mesh {where(path)} contains no geometry")
+    if not np.all(np.isfinite(vertices)):
+        raise NeuralsurfError(f"mesh {where(path)} has NaN or inf vertex coordinates")
+    if not (isinstance(geom, trimesh.Trimesh) and len(geom.faces)):
+        return PointCloud(vertices)
+    faces = np.asarray(geom.faces)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise NeuralsurfError(f"mesh {where(path)} has face indices outside its vertex list")
+    return Mesh(vertices, faces, _colors(geom))
+
+
+def load_mesh(path: Path | str) -> Mesh:
+    """A triangle mesh from ply/obj/glb/off/stl; a file without faces is an error."""
+    geom = load_geometry(path)
+    if isinstance(geom, PointCloud):
+        raise NeuralsurfError(
+            f"mesh {where(path)} has no faces (it is a point cloud of {len(geom.points)} points)"
+        )
+    return geom

@@ -1,0 +1,83 @@
+"""Rendering whole views in chunks (validation, ``render``, ``eval --images``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from neuralsurf.data.cameras import camera_rays
+from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+
+
+@dataclass
+class ImageRender:
+    """A rendered view: rgb (H, W, 3), normal (H, W, 3) in the normalised frame, depth (H, W),
+    opacity (H, W)."""
+
+    rgb: torch.Tensor
+    normal: torch.Tensor
+    depth: torch.Tensor
+    opacity: torch.Tensor
+
+
+def render_view(
+    model: NeuralSurface,
+    K: torch.Tensor,
+    c2w: torch.Tensor,
+    width: int,
+    height: int,
+    state: FieldState,
+    sampling: SamplingConfig,
+    background_color: torch.Tensor | None,
+    distortion: torch.Tensor | None = None,
+    chunk: int = 1024,
+) -> ImageRender:
+    """Render a camera (K (3,3), c2w (4,4) in the normalised frame) at width x height."""
+    device = next(model.parameters()).device
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    pixels = torch.stack([xs, ys], -1).reshape(-1, 2)
+    rays_o, rays_d = camera_rays(
+        K.cpu(), c2w.cpu(), pixels, None if distortion is None else distortion.cpu()
+    )
+    outs = {k: [] for k in ("rgb", "normal", "depth", "opacity")}
+    # Numerical gradients need no graph; analytical ones need autograd even at test time.
+    needs_grad = state.gradient_mode == "analytical"
+    for start in range(0, rays_o.shape[0], chunk):
+        o = rays_o[start : start + chunk].to(device)
+        d = rays_d[start : start + chunk].to(device)
+        with torch.set_grad_enabled(needs_grad):
+            out = render_rays(
+                model, o, d, state, sampling, background_color, perturb=False, laplacian=False
+            )
+        outs["rgb"].append(out.rgb.detach().cpu())
+        outs["normal"].append(out.normal.detach().cpu())
+        outs["depth"].append(out.depth.detach().cpu())
+        outs["opacity"].append(out.opacity.detach().cpu())
+    cat = {k: torch.cat(v) for k, v in outs.items()}
+    return ImageRender(
+        rgb=cat["rgb"].reshape(height, width, 3).clamp(0, 1),
+        normal=cat["normal"].reshape(height, width, 3),
+        depth=cat["depth"].reshape(height, width),
+        opacity=cat["opacity"].reshape(height, width),
+    )
+
+
+def normal_to_image(normal: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
+    """Colour-code normals in camera space (OpenCV axes): (H, W, 3) -> (H, W, 3) in [0, 1]."""
+    cam = normal @ c2w[:3, :3].to(normal)
+    cam = cam * torch.tensor([1.0, -1.0, -1.0])  # x right, y up, z towards the viewer
+    return (cam * 0.5 + 0.5).clamp(0, 1)
+
+
+def depth_to_image(depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
+    """Normalise depth to [0, 1] over covered pixels, grey-scale (H, W, 3)."""
+    valid = opacity > 0.5
+    if valid.any():
+        lo, hi = depth[valid].min(), depth[valid].max()
+        d = ((depth - lo) / (hi - lo).clamp_min(1e-6)).clamp(0, 1)
+    else:
+        d = torch.zeros_like(depth)
+    d = torch.where(valid, 1.0 - d, torch.zeros_like(d))
+    return d[..., None].expand(*d.shape, 3)

@@ -1,0 +1,132 @@
+"""Presets: named :class:`TrainConfig` objects (override any field with ``--set``).
+
+- ``neuralangelo``: the official settings (DESIGN.md section 1), for GPUs: 500k steps.
+- ``neuralangelo-fast``: our default, tuned for a good mesh in ~30 minutes on a 2-core CPU.
+- ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
+  with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
+  ``ng-p`` is ``neuralangelo-fast`` itself.
+- ``neus``: the NeuS baseline: positional-encoding MLP (8x256, skip at 4), analytical
+  gradients, no hash grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.field.background import BackgroundConfig
+from neuralsurf.field.color import ColorConfig
+from neuralsurf.field.model import ModelConfig
+from neuralsurf.field.sdf import SDFConfig
+from neuralsurf.render.renderer import SamplingConfig
+from neuralsurf.train.config import TrainConfig
+from neuralsurf.train.schedules import ScheduleConfig
+
+
+def neuralangelo() -> TrainConfig:
+    return TrainConfig(
+        preset="neuralangelo",
+        model=ModelConfig(
+            sdf=SDFConfig(
+                grid=HashGridConfig(16, 8, 22, 32, 2048), hidden=256, layers=1, feature_dim=256
+            ),
+            color=ColorConfig(hidden=256, layers=4, sh_degree=3, appearance_dim=8),
+            background=BackgroundConfig(samples=32, hidden=256, layers=8),
+        ),
+        sampling=SamplingConfig(coarse=64, importance_rounds=4, importance=16),
+        schedule=ScheduleConfig(
+            iterations=500_000,
+            warmup=5_000,
+            level_steps=5_000,
+            init_active_levels=4,
+            curvature_warmup=5_000,
+            anneal_end=0.1,
+        ),
+        rays_per_step=512,
+        val_every=5_000,
+        checkpoint_every=10_000,
+        mesh_resolution=2048,
+    )
+
+
+def neuralangelo_fast() -> TrainConfig:
+    return TrainConfig(
+        preset="neuralangelo-fast",
+        model=ModelConfig(
+            sdf=SDFConfig(
+                grid=HashGridConfig(12, 2, 19, 16, 512), hidden=64, layers=1, feature_dim=64
+            ),
+            color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
+            background=BackgroundConfig(samples=16, hidden=64, layers=3, freqs=6),
+        ),
+        sampling=SamplingConfig(coarse=32, importance_rounds=2, importance=16),
+        schedule=ScheduleConfig(
+            iterations=2_000,
+            lr=1e-2,
+            weight_decay=1e-2,
+            warmup=50,
+            level_steps=120,
+            init_active_levels=4,
+            curvature_warmup=200,
+            anneal_end=0.1,
+        ),
+        rays_per_step=256,
+        val_every=250,
+        checkpoint_every=250,
+        mesh_resolution=512,
+    )
+
+
+def _variant(name: str, **schedule) -> Callable[[], TrainConfig]:
+    def make() -> TrainConfig:
+        cfg = neuralangelo_fast()
+        return dataclasses.replace(
+            cfg, preset=name, schedule=dataclasses.replace(cfg.schedule, **schedule)
+        )
+
+    return make
+
+
+def neus() -> TrainConfig:
+    cfg = neuralangelo_fast()
+    return dataclasses.replace(
+        cfg,
+        preset="neus",
+        model=dataclasses.replace(
+            cfg.model,
+            sdf=SDFConfig(
+                encoding="fourier",
+                fourier_freqs=6,
+                hidden=256,
+                layers=8,
+                skips=(4,),
+                feature_dim=256,
+            ),
+            color=ColorConfig(hidden=256, layers=4, sh_degree=3),
+        ),
+        schedule=dataclasses.replace(
+            cfg.schedule, gradient="analytical", progressive=False, lr=5e-4, curvature_weight=0.0
+        ),
+    )
+
+
+PRESETS: dict[str, Callable[[], TrainConfig]] = {
+    "neuralangelo": neuralangelo,
+    "neuralangelo-fast": neuralangelo_fast,
+    "ag": _variant("ag", gradient="analytical", progressive=False),
+    "ag-p": _variant("ag-p", gradient="analytical", progressive=True),
+    "ng": _variant(
+        "ng", gradient="tetra4", progressive=False, eps_mode="fixed", eps_fixed=1.0 / 512
+    ),
+    "ng-p": _variant("ng-p"),
+    "neus": neus,
+}
+
+
+def preset(name: str) -> TrainConfig:
+    """The preset called ``name``."""
+    if name not in PRESETS:
+        raise NeuralsurfError(f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
+    return PRESETS[name]()

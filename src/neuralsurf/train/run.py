@@ -1,0 +1,87 @@
+"""Opening a finished (or interrupted) run folder for the mesh, render and eval commands."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.renderer import FieldState
+from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
+from neuralsurf.train.config import TrainConfig, from_dict
+from neuralsurf.train.schedules import growth_of, step_values
+from neuralsurf.train.trainer import DataSpec, build_model, field_state, resolutions_of
+
+
+@dataclass
+class Run:
+    """A trained model with what is needed to use it."""
+
+    path: Path
+    cfg: TrainConfig
+    data: DataSpec
+    model: NeuralSurface
+    step: int
+    to_world: np.ndarray  # (4, 4) normalised -> world
+    background_color: torch.Tensor | None
+    device: torch.device
+
+    def field_state(self) -> FieldState:
+        res = resolutions_of(self.model)
+        values = step_values(self.cfg.schedule, self.step, res, growth_of(res))
+        return field_state(self.model, self.cfg, values)
+
+    def sdf_fn(self):
+        state = self.field_state()
+
+        def sdf(x: torch.Tensor) -> torch.Tensor:
+            return self.model.sdf.sdf(x, state.level_mask)
+
+        return sdf
+
+    def color_fn(self):
+        """Vertex colours: the colour network seen from the outside (view direction = -normal)."""
+        state = self.field_state()
+
+        def color(x: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+            _, feat = self.model.sdf(x, state.level_mask)
+            return self.model.color(x, normal, -normal, feat, None)
+
+        return color
+
+
+def open_run(path: Path | str, device: str = "auto") -> Run:
+    path = Path(path)
+    if not path.is_dir():
+        raise NeuralsurfError(f"{where(path)} is not a run folder (it does not exist)")
+    state = load_checkpoint(path / CHECKPOINT)
+    cfg = from_dict(TrainConfig, state["config"])
+    dev = torch.device(
+        "cuda"
+        if device == "auto" and torch.cuda.is_available()
+        else ("cpu" if device == "auto" else device)
+    )
+    scene = state["scene"]
+    model = build_model(cfg, scene["n_images"], scene["background"])
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise NeuralsurfError(
+            f"checkpoint {where(path / CHECKPOINT)} does not match its config: {exc}"
+        ) from None
+    model.to(dev).eval()
+    bg = scene["background_color"]
+    return Run(
+        path,
+        cfg,
+        DataSpec(**state["data"]),
+        model,
+        int(state["step"]),
+        np.asarray(scene["to_world"], np.float64),
+        None if bg is None else torch.tensor(bg, device=dev),
+        dev,
+    )

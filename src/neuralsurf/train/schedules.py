@@ -1,0 +1,123 @@
+"""Every training schedule as a pure ``step -> value`` function, in one place.
+
+The trainer evaluates them once per step (:func:`step_values`) and applies the result in one
+spot; nothing else changes settings during training.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from neuralsurf.field.gradients import GradientMode
+
+
+@dataclass
+class ScheduleConfig:
+    """Optimisation length, learning rate, coarse-to-fine and loss-weight schedules."""
+
+    iterations: int = 500_000
+    """Training steps."""
+    lr: float = 1e-3
+    """Peak learning rate (AdamW)."""
+    weight_decay: float = 1e-2
+    """AdamW weight decay."""
+    warmup: int = 5_000
+    """Linear learning-rate warm-up steps."""
+    decay_at: tuple[float, ...] = (0.6, 0.8)
+    """Fractions of training at which the learning rate is multiplied by ``decay_gamma``."""
+    decay_gamma: float = 0.1
+    """Learning-rate factor applied at each ``decay_at``."""
+    gradient: GradientMode = "tetra4"
+    """How SDF gradients and the Laplacian are computed."""
+    progressive: bool = True
+    """Coarse-to-fine: enable hash levels one by one (off: all levels from the start)."""
+    init_active_levels: int = 4
+    """Hash levels active at step 0 (official: 4 for DTU, 8 for Tanks and Temples)."""
+    level_steps: int = 5_000
+    """Steps between enabling two levels."""
+    eps_mode: Literal["level", "fixed"] = "level"
+    """``level``: eps = 1 / resolution of the finest active level; ``fixed``: ``eps_fixed``."""
+    eps_fixed: float = 1e-3
+    """Finite-difference step when ``eps_mode`` is ``fixed``."""
+    eikonal_weight: float = 0.1
+    """Weight of the eikonal loss."""
+    curvature_weight: float = 5e-4
+    """Weight of the curvature loss (before warm-up and level decay)."""
+    curvature_warmup: int = 5_000
+    """Linear warm-up of the curvature weight."""
+    anneal_end: float = 0.1
+    """Fraction of training over which the NeuS cos-annealing ratio goes from 0 to 1."""
+    mask_weight: float = 0.0
+    """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off."""
+
+
+@dataclass
+class StepValues:
+    """All scheduled quantities at one step."""
+
+    lr_factor: float
+    active_levels: int
+    eps: float
+    curvature_weight: float
+    cos_anneal: float
+
+
+def lr_factor(cfg: ScheduleConfig, step: int) -> float:
+    """Linear warm-up to 1, then ``decay_gamma`` per passed ``decay_at`` milestone."""
+    warm = min(1.0, (step + 1) / cfg.warmup) if cfg.warmup > 0 else 1.0
+    passed = sum(step >= int(f * cfg.iterations) for f in cfg.decay_at)
+    return warm * cfg.decay_gamma**passed
+
+
+def active_levels(cfg: ScheduleConfig, step: int, levels: int) -> int:
+    """Number of enabled hash levels (all of them when not progressive)."""
+    if not cfg.progressive:
+        return levels
+    return min(levels, cfg.init_active_levels + step // max(cfg.level_steps, 1))
+
+
+def finite_difference_eps(cfg: ScheduleConfig, active: int, resolutions: list[int]) -> float:
+    """eps tied to the finest active level (``1 / resolution``), or fixed."""
+    if cfg.eps_mode == "fixed" or not resolutions:
+        return cfg.eps_fixed
+    return 1.0 / resolutions[active - 1]
+
+
+def curvature_weight(cfg: ScheduleConfig, step: int, active: int, growth: float) -> float:
+    """Warm-up linearly, then divide by the level growth factor for every level enabled."""
+    warm = min(1.0, step / cfg.curvature_warmup) if cfg.curvature_warmup > 0 else 1.0
+    enabled = max(0, active - cfg.init_active_levels) if cfg.progressive else 0
+    return cfg.curvature_weight * warm / growth**enabled
+
+
+def cos_anneal(cfg: ScheduleConfig, step: int) -> float:
+    """NeuS cos-annealing ratio: 0 -> 1 over ``anneal_end * iterations`` steps."""
+    end = cfg.anneal_end * cfg.iterations
+    return 1.0 if end <= 0 else min(1.0, step / end)
+
+
+def step_values(
+    cfg: ScheduleConfig, step: int, resolutions: list[int], growth: float
+) -> StepValues:
+    """Every schedule at ``step``. ``resolutions`` is empty for models without a hash grid."""
+    levels = len(resolutions)
+    active = active_levels(cfg, step, levels) if levels else 0
+    return StepValues(
+        lr_factor=lr_factor(cfg, step),
+        active_levels=active,
+        eps=finite_difference_eps(cfg, active, resolutions),
+        curvature_weight=curvature_weight(cfg, step, active, growth)
+        if levels
+        else cfg.curvature_weight
+        * (min(1.0, step / cfg.curvature_warmup) if cfg.curvature_warmup > 0 else 1.0),
+        cos_anneal=cos_anneal(cfg, step),
+    )
+
+
+def growth_of(resolutions: list[int]) -> float:
+    """Average growth factor between consecutive level resolutions."""
+    if len(resolutions) < 2:
+        return 1.0
+    return math.exp(math.log(resolutions[-1] / resolutions[0]) / (len(resolutions) - 1))

@@ -1,0 +1,407 @@
+"""The training loop: rays from all images, schedules applied in one spot, logs, checkpoints.
+
+A run folder holds ``config.json`` (every setting), ``checkpoint.pt`` (atomic, every
+``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end), ``log.jsonl`` (one JSON object
+per logged step, easy to plot), TensorBoard event files in ``tb/``, validation renders in
+``val/``, and ``mesh.ply`` when training ends.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from neuralsurf.data.load import load_scene
+from neuralsurf.data.scene import Scene
+from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
+from neuralsurf.render.renderer import FieldState, render_rays
+from neuralsurf.train import losses
+from neuralsurf.train.checkpoint import (
+    CHECKPOINT,
+    atomic_write_text,
+    load_checkpoint,
+    save_checkpoint,
+)
+from neuralsurf.train.config import TrainConfig, from_dict, save_json, to_dict
+from neuralsurf.train.schedules import StepValues, growth_of, step_values
+
+
+@dataclass
+class DataSpec:
+    """Where the training data comes from (stored in the checkpoint for later commands)."""
+
+    path: str
+    format: str = "auto"
+    holdout_every: int = 8
+    center: tuple[float, float, float] | None = None
+    radius: float | None = None
+
+    def load(self, split: str, downscale: int) -> Scene:
+        return load_scene(
+            self.path,
+            split=split,
+            downscale=downscale,
+            format=self.format,
+            holdout_every=self.holdout_every,
+            center=self.center,
+            radius=self.radius,
+        )
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise NeuralsurfError("--device cuda was asked for but no CUDA device is available")
+    return torch.device(name)
+
+
+def use_background(cfg: TrainConfig, scene: Scene) -> bool:
+    """The background network is on unless the background is known or masks are used."""
+    if cfg.model.background.enabled is not None:
+        return cfg.model.background.enabled
+    return scene.background is None and cfg.schedule.mask_weight == 0
+
+
+def level_mask(model: NeuralSurface, active: int) -> torch.Tensor | None:
+    grid = model.sdf.grid
+    if grid is None:
+        return None
+    mask = torch.zeros(grid.cfg.levels, device=grid.table.device)
+    mask[:active] = 1.0
+    return mask
+
+
+def resolutions_of(model: NeuralSurface) -> list[int]:
+    return [] if model.sdf.grid is None else model.sdf.grid.resolutions.tolist()
+
+
+def field_state(model: NeuralSurface, cfg: TrainConfig, values: StepValues) -> FieldState:
+    return FieldState(
+        level_mask(model, values.active_levels),
+        values.eps,
+        values.cos_anneal,
+        cfg.schedule.gradient,
+    )
+
+
+def build_model(cfg: TrainConfig, n_images: int, background: bool) -> NeuralSurface:
+    return NeuralSurface(cfg.model, n_images=n_images, background=background)
+
+
+class Trainer:
+    """Owns the scene, the model, the optimiser and the run folder."""
+
+    def __init__(self, cfg: TrainConfig, data: DataSpec, run_dir: Path, resume: bool = False):
+        self.run_dir = run_dir
+        ckpt_path = run_dir / CHECKPOINT
+        state = None
+        if resume:
+            state = load_checkpoint(ckpt_path)
+            cfg = from_dict(TrainConfig, state["config"])
+            data = DataSpec(**state["data"])
+        elif ckpt_path.exists():
+            raise NeuralsurfError(
+                f"{where(run_dir)} already holds a run: pass --resume to continue it, "
+                "or choose another --output"
+            )
+        self.cfg, self.data = cfg, data
+        self.device = pick_device(cfg.device)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self._seed(cfg.seed)
+        self.scene = data.load("train", cfg.downscale)
+        try:
+            self.val_scene = data.load("test", cfg.downscale)
+        except NeuralsurfError:
+            self.val_scene = None
+        self.background = use_background(cfg, self.scene)
+        self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(),
+            lr=cfg.schedule.lr,
+            weight_decay=cfg.schedule.weight_decay,
+            betas=(0.9, 0.99),
+            eps=1e-15,
+        )
+        self.images = self.scene.images.to(self.device)
+        self.masks = None if self.scene.masks is None else self.scene.masks.to(self.device)
+        self.bg_color = (
+            None
+            if self.scene.background is None
+            else torch.tensor(self.scene.background, device=self.device)
+        )
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.resolutions = resolutions_of(self.model)
+        self.growth = growth_of(self.resolutions)
+        self.step = 0
+        self.elapsed = 0.0
+        if state is not None:
+            self._restore(state)
+        self._stop_signal: int | None = None
+
+    # -- state -----------------------------------------------------------------------------
+    @staticmethod
+    def _seed(seed: int) -> None:
+        random.seed(seed)
+        np.random.seed(seed)
+        torch.manual_seed(seed)
+
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "elapsed": self.elapsed,
+            "config": to_dict(self.cfg),
+            "data": to_dict(self.data),
+            "scene": {
+                "n_images": len(self.scene),
+                "background": self.background,
+                "background_color": self.scene.background,
+                "to_world": self.scene.to_world.tolist(),
+            },
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "generator": self.generator.get_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            },
+        }
+
+    def _restore(self, state: dict) -> None:
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise NeuralsurfError(
+                f"checkpoint {where(self.run_dir / CHECKPOINT)} does not match its config: {exc}"
+            ) from None
+        self.step = int(state["step"])
+        self.elapsed = float(state["elapsed"])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        self.generator.set_state(rng["generator"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        if rng.get("cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+
+    def save(self) -> None:
+        save_checkpoint(self.run_dir / CHECKPOINT, self.state_dict())
+
+    # -- one step --------------------------------------------------------------------------
+    def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Random pixels of random training images: image index (R,), pixels (R, 2) (col, row)."""
+        n = self.cfg.rays_per_step
+        g = self.generator
+        idx = torch.randint(0, len(self.scene), (n,), generator=g)
+        cols = torch.randint(0, self.scene.width, (n,), generator=g)
+        rows = torch.randint(0, self.scene.height, (n,), generator=g)
+        return idx, torch.stack([cols, rows], -1), rows
+
+    def train_step(self) -> dict[str, float]:
+        cfg = self.cfg
+        values = step_values(cfg.schedule, self.step, self.resolutions, self.growth)
+        for group in self.optimizer.param_groups:
+            group["lr"] = cfg.schedule.lr * values.lr_factor
+        state = field_state(self.model, cfg, values)
+        idx, pixels, rows = self.sample_batch()
+        rays_o, rays_d = self.scene.rays(idx, pixels)
+        rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
+        idx_d, cols_d, rows_d = (
+            idx.to(self.device),
+            pixels[:, 0].to(self.device),
+            rows.to(self.device),
+        )
+        target = self.images[idx_d, rows_d, cols_d]
+        appearance = idx_d if cfg.model.color.appearance_dim > 0 else None
+        out = render_rays(
+            self.model,
+            rays_o,
+            rays_d,
+            state,
+            cfg.sampling,
+            self.bg_color,
+            image_index=appearance,
+            perturb=True,
+            laplacian=values.curvature_weight > 0,
+        )
+        l_rgb = losses.rgb_l1(out.rgb, target)
+        l_eik = losses.eikonal(out.gradient, out.valid)
+        loss = l_rgb + cfg.schedule.eikonal_weight * l_eik
+        l_curv = torch.zeros(())
+        if out.laplacian is not None:
+            l_curv = losses.curvature(out.laplacian, out.valid)
+            loss = loss + values.curvature_weight * l_curv
+        l_mask = torch.zeros(())
+        if cfg.schedule.mask_weight > 0 and self.masks is not None:
+            l_mask = losses.mask_bce(out.opacity, self.masks[idx_d, rows_d, cols_d])
+            loss = loss + cfg.schedule.mask_weight * l_mask
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        mse = ((out.rgb.detach() - target) ** 2).mean().item()
+        return {
+            "loss": loss.item(),
+            "rgb_l1": l_rgb.item(),
+            "eikonal": l_eik.item(),
+            "curvature": l_curv.item(),
+            "mask": l_mask.item(),
+            "psnr": -10.0 * math.log10(max(mse, 1e-10)),
+            "lr": cfg.schedule.lr * values.lr_factor,
+            "inv_s": self.model.inv_s().item(),
+            "active_levels": values.active_levels,
+            "eps": values.eps,
+            "curvature_weight": values.curvature_weight,
+            "cos_anneal": values.cos_anneal,
+        }
+
+    # -- validation ------------------------------------------------------------------------
+    def current_state(self) -> FieldState:
+        values = step_values(self.cfg.schedule, self.step, self.resolutions, self.growth)
+        return field_state(self.model, self.cfg, values)
+
+    def validate(self, writer) -> dict[str, float]:
+        scene = self.val_scene or self.scene
+        ds = max(1, self.cfg.val_downscale)
+        K = scene.K[0].clone()
+        K[:2] /= ds
+        w, h = scene.width // ds, scene.height // ds
+        self.model.eval()
+        r = render_view(
+            self.model,
+            K,
+            scene.c2w[0],
+            w,
+            h,
+            self.current_state(),
+            self.cfg.sampling,
+            self.bg_color,
+            None if scene.distortion is None else scene.distortion[0],
+            chunk=self.cfg.render_chunk,
+        )
+        self.model.train()
+        gt = scene.image(0)
+        gt = torch.nn.functional.avg_pool2d(gt.permute(2, 0, 1)[None], ds)[0].permute(1, 2, 0)
+        gt = gt[:h, :w]
+        mse = ((r.rgb - gt) ** 2).mean().item()
+        psnr = -10.0 * math.log10(max(mse, 1e-10))
+        normal = normal_to_image(r.normal, scene.c2w[0])
+        depth = depth_to_image(r.depth, r.opacity)
+        row = torch.cat([gt, r.rgb, normal, depth], 1)
+        out_dir = self.run_dir / "val"
+        out_dir.mkdir(exist_ok=True)
+        from PIL import Image
+
+        Image.fromarray((row.numpy() * 255).round().astype(np.uint8)).save(
+            out_dir / f"{self.step:07d}.png"
+        )
+        if writer is not None:
+            writer.add_image("val/gt_rgb_normal_depth", row.permute(2, 0, 1), self.step)
+            writer.add_scalar("val/psnr", psnr, self.step)
+        return {"val_psnr": psnr}
+
+    # -- the loop --------------------------------------------------------------------------
+    def _on_signal(self, signum, _frame) -> None:
+        self._stop_signal = signum
+
+    def fit(self, minutes: float | None = None, progress: bool = True) -> dict:
+        """Train until the configured iterations or the time budget; returns a summary."""
+        cfg = self.cfg
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.run_dir / "config.json", save_json(cfg))
+        atomic_write_text(self.run_dir / "data.json", json.dumps(to_dict(self.data), indent=2))
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(self.run_dir / "tb"))
+        log_file = open(self.run_dir / "log.jsonl", "a")  # noqa: SIM115 - closed in finally
+        old_handlers = {
+            s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)
+        }
+        budget = None if minutes is None else minutes * 60.0
+        bar = tqdm(
+            total=cfg.schedule.iterations,
+            initial=self.step,
+            disable=not progress,
+            dynamic_ncols=True,
+            desc="fit",
+        )
+        reason = "completed"
+        finished = False
+        last = {}
+        window_t, window_steps = time.perf_counter(), 0
+        try:
+            while self.step < cfg.schedule.iterations:
+                if self._stop_signal is not None:
+                    reason = f"stopped by signal {signal.Signals(self._stop_signal).name}"
+                    break
+                if budget is not None and self.elapsed >= budget:
+                    reason = f"time budget of {minutes:g} min reached"
+                    break
+                t0 = time.perf_counter()
+                metrics = self.train_step()
+                self.step += 1
+                self.elapsed += time.perf_counter() - t0
+                window_steps += 1
+                if not all(math.isfinite(v) for v in (metrics["loss"],)):
+                    raise NeuralsurfError(f"loss became non-finite at step {self.step}")
+                if self.step % cfg.log_every == 0 or self.step == 1:
+                    now = time.perf_counter()
+                    metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
+                    metrics["rays_per_s"] = metrics["it_per_s"] * cfg.rays_per_step
+                    window_t, window_steps = now, 0
+                    metrics["step"] = self.step
+                    metrics["elapsed_s"] = self.elapsed
+                    log_file.write(json.dumps(metrics) + "\n")
+                    log_file.flush()
+                    for k, v in metrics.items():
+                        if k != "step":
+                            writer.add_scalar(f"train/{k}", v, self.step)
+                    bar.set_postfix(
+                        loss=f"{metrics['loss']:.4f}",
+                        psnr=f"{metrics['psnr']:.2f}",
+                        it_s=f"{metrics['it_per_s']:.2f}",
+                    )
+                    last = metrics
+                if cfg.val_every and self.step % cfg.val_every == 0:
+                    val = self.validate(writer)
+                    log_file.write(json.dumps({"step": self.step, **val}) + "\n")
+                    log_file.flush()
+                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                    self.save()
+                bar.update(1)
+            finished = True
+        finally:
+            bar.close()
+            for s, h in old_handlers.items():
+                signal.signal(s, h)
+            if finished:  # never overwrite a good checkpoint with a failed step's state
+                self.save()
+            log_file.close()
+            writer.flush()
+            writer.close()
+        return {
+            "reason": reason,
+            "step": self.step,
+            "elapsed_s": self.elapsed,
+            "last": last,
+            "interrupted": self._stop_signal is not None,
+        }
+
+
+def threads_default() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
