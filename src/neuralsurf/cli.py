@@ -9,10 +9,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from neuralsurf.commands import fit, info, mesh
+from neuralsurf.commands import demo, fit, info, mesh, render
 from neuralsurf.errors import NeuralsurfError
 
-COMMANDS = (info, fit, mesh)
+COMMANDS = (info, fit, mesh, render, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,8 @@ from typing import Literal
 import torch
 from torch import nn
 
+from neuralsurf.encoding.cpp import hash_encode_cpu, load_extension
+
 PRIMES = (1, 2654435761, 805459861)
 CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
 
@@ -40,8 +42,10 @@ class HashGridConfig:
     """Resolution of the finest level."""
     init_scale: float = 1e-4
     """Table entries start uniform in [-init_scale, init_scale]."""
-    backend: Literal["torch"] = "torch"
-    """Implementation: ``torch`` is the vectorised pure-PyTorch reference."""
+    backend: Literal["auto", "torch", "cpp"] = "auto"
+    """Implementation: ``torch`` (vectorised pure-PyTorch reference, twice differentiable),
+    ``cpp`` (fused C++/OpenMP kernel, gradients to the table only), ``auto`` (``cpp`` on CPU
+    when the points need no gradient and the kernel builds, else ``torch``)."""
 
 
 def level_resolutions(cfg: HashGridConfig) -> list[int]:
@@ -120,6 +124,15 @@ class HashGrid(nn.Module):
     def forward(self, x: torch.Tensor, level_mask: torch.Tensor | None = None) -> torch.Tensor:
         match self.cfg.backend:
             case "torch":
+                return hash_encode(x, self.table, self.resolutions, self.dense, level_mask)
+            case "cpp":
+                if x.requires_grad:
+                    raise ValueError("the cpp hash-grid backend gives no gradient to the points")
+                return hash_encode_cpu(x, self.table, self.resolutions, self.dense, level_mask)
+            case "auto":
+                if x.device.type == "cpu" and not x.requires_grad and load_extension():
+                    return hash_encode_cpu(x, self.table, self.resolutions, self.dense,
+                                           level_mask)
                 return hash_encode(x, self.table, self.resolutions, self.dense, level_mask)
             case other:
                 raise ValueError(f"unknown hash-grid backend '{other}'")

@@ -152,6 +152,15 @@ class Trainer:
             self._restore(state)
         self._stop_signal: int | None = None
 
+    def _adam_kwargs(self) -> dict:
+        # The fused implementation is several times faster on large hash tables (one pass
+        # over the parameters instead of one per operation).
+        try:
+            torch.optim.AdamW([torch.zeros(1, device=self.device, requires_grad=True)], fused=True)
+            return {"fused": True}
+        except (RuntimeError, TypeError):
+            return {"foreach": True}
+
     # -- state -----------------------------------------------------------------------------
     @staticmethod
     def _seed(seed: int) -> None:

@@ -1,0 +1,133 @@
+// Fused multi-resolution hash encoding for CPU (OpenMP).
+//
+// Reproduces neuralsurf.encoding.hashgrid.hash_encode exactly (same float32 arithmetic, same
+// uint32 hash), for the case where no gradient with respect to the points is needed
+// (numerical SDF gradients): forward, and backward to the table.
+//
+// forward:  out[p, l*F + f] = mask[l] * sum_c w_c(p, l) * table[l, idx_c(p, l), f]
+// backward: grad_table[l, idx_c, f] += mask[l] * w_c * grad_out[p, l*F + f]
+// The backward pass parallelises over levels, so no two threads write the same row.
+
+#include <torch/extension.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+constexpr uint32_t kPrime1 = 2654435761u;
+constexpr uint32_t kPrime2 = 805459861u;
+
+struct Corners {
+  int64_t idx[8];
+  float w[8];
+};
+
+inline void corners(const float* x, int64_t res, bool dense, int64_t table_size, Corners& c) {
+  int64_t base[3];
+  float frac[3];
+  const float r = static_cast<float>(res);
+  for (int d = 0; d < 3; ++d) {
+    const float pos = x[d] * r;
+    int64_t b = static_cast<int64_t>(std::floor(pos));
+    b = b < 0 ? 0 : b;
+    b = b > res - 1 ? res - 1 : b;
+    base[d] = b;
+    frac[d] = pos - static_cast<float>(b);
+  }
+  const int64_t stride = res + 1;
+  for (int k = 0; k < 8; ++k) {
+    const int64_t i = base[0] + (k & 1), j = base[1] + ((k >> 1) & 1), l = base[2] + ((k >> 2) & 1);
+    int64_t index;
+    if (dense) {
+      index = (i + stride * (j + stride * l)) % table_size;
+    } else {
+      const uint32_t h = static_cast<uint32_t>(i) ^ (static_cast<uint32_t>(j) * kPrime1) ^
+                         (static_cast<uint32_t>(l) * kPrime2);
+      index = static_cast<int64_t>(h) % table_size;
+    }
+    c.idx[k] = index;
+    // Same evaluation order as the reference: product over x, y, z of (frac or 1 - frac).
+    const float wx = (k & 1) ? frac[0] : 1.0f - frac[0];
+    const float wy = ((k >> 1) & 1) ? frac[1] : 1.0f - frac[1];
+    const float wz = ((k >> 2) & 1) ? frac[2] : 1.0f - frac[2];
+    c.w[k] = wx * wy * wz;
+  }
+}
+
+}  // namespace
+
+torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor resolutions,
+                           torch::Tensor dense, torch::Tensor mask) {
+  TORCH_CHECK(x.dtype() == torch::kFloat32 && table.dtype() == torch::kFloat32,
+              "hash_forward expects float32");
+  x = x.contiguous();
+  table = table.contiguous();
+  const int64_t n = x.size(0), levels = table.size(0), tsize = table.size(1),
+                feats = table.size(2);
+  auto out = torch::zeros({n, levels * feats}, x.options());
+  const float* xp = x.data_ptr<float>();
+  const float* tp = table.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  auto res = resolutions.to(torch::kInt64).contiguous();
+  auto dn = dense.to(torch::kBool).contiguous();
+  auto mk = mask.to(torch::kFloat32).contiguous();
+  const int64_t* rp = res.data_ptr<int64_t>();
+  const bool* dp = dn.data_ptr<bool>();
+  const float* mp = mk.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+  for (int64_t p = 0; p < n; ++p) {
+    Corners c;
+    for (int64_t l = 0; l < levels; ++l) {
+      if (mp[l] == 0.0f) continue;
+      corners(xp + 3 * p, rp[l], dp[l], tsize, c);
+      const float* tl = tp + l * tsize * feats;
+      float* o = op + p * levels * feats + l * feats;
+      for (int64_t f = 0; f < feats; ++f) {
+        float acc = 0.0f;
+        for (int k = 0; k < 8; ++k) acc += tl[c.idx[k] * feats + f] * c.w[k];
+        o[f] = acc * mp[l];
+      }
+    }
+  }
+  return out;
+}
+
+torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tensor table_shape_ref,
+                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor mask) {
+  grad_out = grad_out.contiguous().to(torch::kFloat32);
+  x = x.contiguous();
+  const int64_t n = x.size(0), levels = table_shape_ref.size(0), tsize = table_shape_ref.size(1),
+                feats = table_shape_ref.size(2);
+  auto grad = torch::zeros({levels, tsize, feats}, x.options());
+  const float* xp = x.data_ptr<float>();
+  const float* gp = grad_out.data_ptr<float>();
+  float* gt = grad.data_ptr<float>();
+  auto res = resolutions.to(torch::kInt64).contiguous();
+  auto dn = dense.to(torch::kBool).contiguous();
+  auto mk = mask.to(torch::kFloat32).contiguous();
+  const int64_t* rp = res.data_ptr<int64_t>();
+  const bool* dp = dn.data_ptr<bool>();
+  const float* mp = mk.data_ptr<float>();
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int64_t l = 0; l < levels; ++l) {
+    if (mp[l] == 0.0f) continue;
+    float* gl = gt + l * tsize * feats;
+    Corners c;
+    for (int64_t p = 0; p < n; ++p) {
+      corners(xp + 3 * p, rp[l], dp[l], tsize, c);
+      const float* g = gp + p * levels * feats + l * feats;
+      for (int k = 0; k < 8; ++k) {
+        const float wk = c.w[k] * mp[l];
+        for (int64_t f = 0; f < feats; ++f) gl[c.idx[k] * feats + f] += wk * g[f];
+      }
+    }
+  }
+  return grad;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &hash_forward, "hash encoding forward (CPU)");
+  m.def("backward", &hash_backward, "hash encoding backward to the table (CPU)");
+}

@@ -1,0 +1,154 @@
+"""The run report: ``RUN/report.md`` and ``RUN/report.json``, what a user opens first.
+
+It gathers the settings, the loss and PSNR curves (``report_curves.png``), thumbnails of the
+latest validation render and of any renders, mesh statistics, and every metrics file a
+command wrote into the run (``metrics_*.json``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from neuralsurf.train.checkpoint import atomic_write_text
+
+METRICS_GLOB = "metrics_*.json"
+
+
+def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:
+    """Training rows and validation rows of ``log.jsonl``."""
+    train, val = [], []
+    path = run_dir / "log.jsonl"
+    if not path.is_file():
+        return train, val
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line torn by a kill; the rest of the log is still good
+        (val if "val_psnr" in row else train).append(row)
+    return train, val
+
+
+def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
+    if not train:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([r["step"] for r in train])
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
+    ax = axes[0]
+    for key in ("loss", "rgb_l1"):
+        ax.plot(steps, [r[key] for r in train], label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title("loss")
+    ax.legend()
+    ax = axes[1]
+    ax.plot(steps, [r["eikonal"] for r in train], label="eikonal")
+    ax.plot(steps, [r["curvature"] for r in train], label="curvature")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title("regularisers")
+    ax.legend()
+    ax = axes[2]
+    ax.plot(steps, [r["psnr"] for r in train], label="train batch", alpha=0.6)
+    if val:
+        ax.plot([r["step"] for r in val], [r["val_psnr"] for r in val], "o-", label="held-out view")
+    ax.set_xlabel("step")
+    ax.set_title("PSNR (dB)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def mesh_stats(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    import trimesh
+
+    m = trimesh.load(path, process=False, force="mesh")
+    return {
+        "file": path.name,
+        "vertices": int(len(m.vertices)),
+        "faces": int(len(m.faces)),
+        "watertight": bool(m.is_watertight),
+        "components": int(len(m.split(only_watertight=False))) if len(m.faces) < 2_000_000
+        else None,
+        "extent": [float(v) for v in np.ptp(m.vertices, axis=0)],
+        "area": float(m.area),
+    }
+
+
+def write_report(run_dir: Path) -> Path:
+    """(Re)write the report of a run folder; returns the path of ``report.md``."""
+    run_dir = Path(run_dir)
+    train, val = read_log(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").is_file() else {}
+    data = json.loads((run_dir / "data.json").read_text()) if (run_dir / "data.json").is_file() else {}
+    has_plot = plot_curves(train, val, run_dir / "report_curves.png")
+    mesh = mesh_stats(run_dir / "mesh.ply")
+    metrics = {}
+    for p in sorted(run_dir.glob(METRICS_GLOB)):
+        try:
+            metrics[p.stem.removeprefix("metrics_")] = json.loads(p.read_text())
+        except json.JSONDecodeError:
+            continue
+    val_images = sorted((run_dir / "val").glob("*.png")) if (run_dir / "val").is_dir() else []
+    renders = sorted((run_dir / "render").glob("*_rgb.png"))[:3] if (run_dir / "render").is_dir() else []
+    last = train[-1] if train else {}
+    summary = {
+        "data": data,
+        "preset": cfg.get("preset"),
+        "steps": last.get("step"),
+        "elapsed_s": last.get("elapsed_s"),
+        "final": {k: last.get(k) for k in ("loss", "rgb_l1", "eikonal", "curvature", "psnr",
+                                           "inv_s", "it_per_s", "rays_per_s")},
+        "val_psnr": [(r["step"], r["val_psnr"]) for r in val],
+        "mesh": mesh,
+        "metrics": metrics,
+        "config": cfg,
+    }
+    atomic_write_text(run_dir / "report.json", json.dumps(summary, indent=2))
+    lines = [f"# neuralsurf run `{run_dir.name}`", ""]
+    lines += [f"- data: `{data.get('path', '?')}`", f"- preset: `{cfg.get('preset', '?')}`"]
+    if last:
+        lines += [
+            f"- trained {last['step']} steps in {last['elapsed_s'] / 60:.1f} min "
+            f"({last.get('it_per_s', 0):.2f} it/s, {last.get('rays_per_s', 0):.0f} rays/s at the end)",
+            f"- final batch loss {last['loss']:.4f}, PSNR {last['psnr']:.2f} dB, "
+            f"sharpness inv_s {last['inv_s']:.0f}",
+        ]
+    if val:
+        lines.append(f"- held-out view PSNR {val[-1]['val_psnr']:.2f} dB at step {val[-1]['step']}")
+    lines.append("")
+    if has_plot:
+        lines += ["## Curves", "", "![curves](report_curves.png)", ""]
+    if val_images:
+        rel = val_images[-1].relative_to(run_dir)
+        lines += ["## Latest validation render", "", "ground truth | rgb | normals | depth", "",
+                  f"![validation]({rel})", ""]
+    if renders:
+        lines += ["## Renders", ""] + [f"![{p.stem}]({p.relative_to(run_dir)})" for p in renders]
+        lines.append("")
+    if mesh:
+        lines += ["## Mesh", "", "| file | vertices | faces | watertight | components | extent (world) |",
+                  "|---|---|---|---|---|---|",
+                  f"| {mesh['file']} | {mesh['vertices']} | {mesh['faces']} | {mesh['watertight']} "
+                  f"| {mesh['components']} | {' x '.join(f'{v:.3g}' for v in mesh['extent'])} |", ""]
+    for name, m in metrics.items():
+        lines += [f"## Metrics: {name}", "", "| metric | value |", "|---|---|"]
+        for k, v in m.items():
+            if isinstance(v, int | float):
+                lines.append(f"| {k} | {v:.6g} |")
+        lines.append("")
+    lines += ["## Settings", "", "```json", json.dumps(cfg, indent=2), "```", ""]
+    atomic_write_text(run_dir / "report.md", "\n".join(lines))
+    return run_dir / "report.md"
