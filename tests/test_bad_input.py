@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import make_rig, opengl, projection, write_rgb
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
@@ -93,6 +93,18 @@ def reflect(m: np.ndarray) -> None:
 
 def nan(m: np.ndarray) -> None:
     m[1, 3] = np.nan
+
+
+def zero_bottom_row(m: np.ndarray) -> None:
+    m[3] = 0
+
+
+def projective_bottom_row(m: np.ndarray) -> None:
+    m[3, 0] = 0.5
+
+
+def huge_translation(frame: dict) -> None:
+    frame["transform_matrix"][0][3] = 10**400  # valid JSON, too large for a float
 
 
 def empty_test_split(root: Path) -> Path:
@@ -177,7 +189,10 @@ CLI_CASES = {
     "JSON list at top": (lambda root: transforms(root, [1, 2]), "transforms.json"),
     "no frames": (lambda root: transforms(root, {**INTRINSICS}), "transforms.json"),
     "frames not a list": (lambda root: transforms(root, {"frames": {"a": 1}}), "transforms.json"),
-    "frames empty": (lambda root: transforms(root, {**INTRINSICS, "frames": []}), "transforms.json"),
+    "frames empty": (
+        lambda root: transforms(root, {**INTRINSICS, "frames": []}),
+        "transforms.json",
+    ),
     "frame not an object": (
         lambda root: transforms(root, {**INTRINSICS, "frames": [1, 2]}),
         "transforms.json",
@@ -196,6 +211,8 @@ CLI_CASES = {
     "pose with NaN": (with_frame(matrix(nan)), "transforms.json"),
     "rotation not orthonormal": (with_frame(matrix(scale)), "transforms.json"),
     "rotation is a reflection": (with_frame(matrix(reflect)), "transforms.json"),
+    "bottom row all zero": (with_frame(matrix(zero_bottom_row)), "transforms.json"),
+    "bottom row not 0 0 0 1": (with_frame(matrix(projective_bottom_row)), "transforms.json"),
     "no focal length": (
         lambda root: transforms(root, {"w": W, "h": H, "frames": frames()}),
         "transforms.json",
@@ -230,7 +247,14 @@ CLI_CASES = {
         with_frame(lambda f: f.update(file_path="a" * 300 + ".png")),
         "transforms.json",
     ),
-    "file_path is the root folder": (with_frame(lambda f: f.update(file_path="/")), "transforms.json"),
+    "transform_matrix with a huge integer": (
+        with_frame(huge_translation),
+        "transforms.json",
+    ),
+    "file_path is the root folder": (
+        with_frame(lambda f: f.update(file_path="/")),
+        "transforms.json",
+    ),
     # NeuS / IDR
     "masks fewer than images": (neus_bad({}, n_masks=2), "mask"),
     "cameras npz corrupt": (neus_corrupt_npz, "cameras_sphere.npz"),
@@ -304,6 +328,20 @@ def test_info_on_a_train_only_capture(tmp_path, capsys):
     assert "4 train" in out
 
 
+def test_info_survives_a_degenerate_sphere(tmp_path, capsys):
+    """Principal point a hair from the border: the axes' meeting point is on the frustum edge,
+    so the estimated sphere has radius ~1e-301 and the normalised cameras overflow float32."""
+    data = {"camera_angle_x": 0.9, "cx": 1e-300, "frames": frames(1)}
+    root = transforms(tmp_path / "case", data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rc = main(["info", str(root)])
+    out, err = capsys.readouterr()
+    assert rc in (0, 2)
+    if rc == 2:
+        assert len(err.strip().splitlines()) == 1 and err.startswith("neuralsurf: ")
+
+
 # --- errors found only when the pixels are read (info loads with check_images=False) --------
 
 
@@ -372,8 +410,9 @@ JSON = st.recursive(
     | st.integers()
     | st.floats(allow_nan=True, allow_infinity=True)
     | st.text(max_size=8),
-    lambda inner: st.lists(inner, max_size=4)
-    | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
     max_leaves=12,
 )
 EDGES = [0, -1, 0.5, 1e-300, 1e308, 10**400, -(10**30), float("nan"), float("inf"), "", "1"]
@@ -394,9 +433,7 @@ def perturbed(matrix: list, index: int, value) -> list:
 
 MATRIX = st.one_of(
     st.just(VALID_FRAME["transform_matrix"]),
-    st.builds(
-        perturbed, st.just(VALID_FRAME["transform_matrix"]), st.integers(0, 15), VALUE
-    ),
+    st.builds(perturbed, st.just(VALID_FRAME["transform_matrix"]), st.integers(0, 15), VALUE),
     st.lists(st.lists(st.floats(-10, 10) | VALUE, min_size=4, max_size=4), min_size=3, max_size=5),
     VALUE,
 )
@@ -449,6 +486,21 @@ def transforms_json(draw):
     database=None,
 )
 @given(data=transforms_json())
+# Crashes the fuzzer found (kept so they fail deterministically until fixed).
+@example(data={"camera_angle_x": 0, "frames": [VALID_FRAME]})
+@example(data={"camera_angle_x": 0.9, "camera_angle_y": 0.0, "frames": [VALID_FRAME]})
+@example(data={**BASES[0], "k1": 10**400, "frames": [VALID_FRAME]})
+@example(data={**BASES[0], "frames": [{**VALID_FRAME, "file_path": "images/\x00.png"}]})
+@example(data={**BASES[0], "frames": [{**VALID_FRAME, "file_path": "/"}]})
+@example(data={**BASES[0], "frames": [{**VALID_FRAME, "file_path": "x" * 300}]})
+@example(
+    data={
+        **BASES[0],
+        "frames": [
+            {**VALID_FRAME, "transform_matrix": VALID_FRAME["transform_matrix"][:3] + [[0] * 4]}
+        ],
+    }
+)
 def test_random_transforms_json_only_raises_neuralsurf_error(tmp_path_factory, data):
     root = tmp_path_factory.mktemp("fuzz")
     write_rgb(root / "images" / "000.png", W, H)
@@ -459,3 +511,4 @@ def test_random_transforms_json_only_raises_neuralsurf_error(tmp_path_factory, d
             load_scene(root, split="all")
         except NeuralsurfError:
             pass
+        assert main(["info", str(root)]) in (0, 2)

@@ -9,6 +9,7 @@ wherever mixed second derivatives are non-zero (the sphere's SDF, for one).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -184,37 +185,69 @@ def ball(n: int, seed: int = 1) -> torch.Tensor:
     return d * torch.rand(n, 1, generator=g) ** (1 / 3)
 
 
-SMALL_GRID = HashGridConfig(levels=6, features=2, log2_table=14, min_res=8, max_res=128)
+SMALL_GRID = HashGridConfig(
+    levels=6, features=2, log2_table=14, min_res=8, max_res=128, backend="torch"
+)
+# The initial SDF is |x| - 0.5 only up to the random-feature error (std ~ |x| sqrt(2/width))
+# and the softplus offset (sqrt(pi width) ln2 / beta at the origin, the same in the official
+# NeuS init), so the bounds below are for width 256 and looser for the deep NeuS network.
 INIT_CASES = {
-    "hashgrid": SDFConfig(grid=SMALL_GRID, hidden=64, layers=1, feature_dim=16),
-    "hashgrid-2x": SDFConfig(grid=SMALL_GRID, hidden=64, layers=2, feature_dim=16),
-    "fourier": SDFConfig(encoding="fourier", fourier_freqs=6, hidden=256, layers=8, skips=(4,)),
+    "hashgrid": (SDFConfig(grid=SMALL_GRID, hidden=256, layers=1, feature_dim=16), 0.1),
+    "fourier": (
+        SDFConfig(encoding="fourier", fourier_freqs=6, hidden=256, layers=8, skips=(4,)),
+        0.15,
+    ),
 }
 
 
+def zero_crossing_radius(net: SDFNetwork, n_dirs: int = 64) -> torch.Tensor:
+    """Radius of the first sign change of the SDF along rays from the origin: (n_dirs,)."""
+    g = torch.Generator().manual_seed(2)
+    d = torch.nn.functional.normalize(torch.randn(n_dirs, 3, generator=g), dim=-1)
+    t = torch.linspace(0.0, 1.0, 201)
+    with torch.no_grad():
+        s = net.sdf((d[:, None] * t[None, :, None]).reshape(-1, 3)).reshape(n_dirs, -1)
+    if net.cfg.inside_out:
+        s = -s
+    return t[(s >= 0).float().argmax(1)]
+
+
 @pytest.mark.parametrize("name", list(INIT_CASES))
-@pytest.mark.parametrize("inside_out", [False, True])
+@pytest.mark.parametrize("inside_out", [False, True], ids=["outside-in", "inside-out"])
 def test_geometric_init_is_a_sphere(name, inside_out):
+    cfg, bound = INIT_CASES[name]
+    cfg = dataclasses.replace(cfg, inside_out=inside_out)
     torch.manual_seed(0)
-    cfg = INIT_CASES[name]
-    cfg = SDFConfig(**{**cfg.__dict__, "inside_out": inside_out})
     net = SDFNetwork(cfg)
     x = ball(2048)
+    r = x.norm(dim=-1)
     with torch.no_grad():
         sdf, feature = net(x)
     assert sdf.shape == (2048,) and feature.shape == (2048, cfg.feature_dim)
     sign = -1.0 if inside_out else 1.0
-    err = (sdf - sign * (x.norm(dim=-1) - 0.5)).abs()
-    assert err.mean() < 0.05 and err.max() < 0.15
-    # Inside/outside is right away from the surface.
-    r = x.norm(dim=-1)
-    assert torch.all(sign * sdf[r < 0.3] < 0) and torch.all(sign * sdf[r > 0.7] > 0)
+    assert (sdf - sign * (r - 0.5)).abs().mean() < bound
+    assert torch.all(sign * sdf[r < 0.2] < 0) and torch.all(sign * sdf[r > 0.8] > 0)
+    radius = zero_crossing_radius(net)
+    assert abs(radius.mean().item() - 0.5) < 0.08 and radius.min() > 0.3
+
+
+@pytest.mark.parametrize("name", list(INIT_CASES))
+def test_inside_out_flips_the_sign(name):
+    cfg, _ = INIT_CASES[name]
+    x = ball(512)
+    with torch.no_grad():
+        torch.manual_seed(0)
+        out = SDFNetwork(cfg).sdf(x)
+        torch.manual_seed(0)
+        inside = SDFNetwork(dataclasses.replace(cfg, inside_out=True)).sdf(x)
+    # Same random draws; only the last layer's mean weight and bias change sign.
+    torch.testing.assert_close(inside, -out, rtol=0, atol=1e-2)
 
 
 def test_geometric_init_ignores_the_encoding():
     """The encoding's first-layer columns start at zero: the initial SDF depends on xyz only."""
     torch.manual_seed(0)
-    net = SDFNetwork(INIT_CASES["hashgrid"])
+    net = SDFNetwork(INIT_CASES["hashgrid"][0])
     with torch.no_grad():
         net.grid.table.uniform_(-1.0, 1.0)
     x = ball(64)

@@ -192,12 +192,12 @@ def test_neus_decomposes_world_mats(write_neus):
     scene = load_scene(root, split="all")
     assert scene.normalization.rule == "format"
     np.testing.assert_allclose(scene.to_world.numpy(), S, atol=1e-5)
-    np.testing.assert_allclose(
-        scene.c2w.numpy(), expected_normalized_c2w(rig.c2w, S), atol=1e-5
-    )
+    np.testing.assert_allclose(scene.c2w.numpy(), expected_normalized_c2w(rig.c2w, S), atol=1e-5)
     rot = scene.c2w[:, :3, :3].double()
     torch.testing.assert_close(
-        rot @ rot.transpose(1, 2), torch.eye(3, dtype=torch.double).expand(6, 3, 3), atol=1e-6,
+        rot @ rot.transpose(1, 2),
+        torch.eye(3, dtype=torch.double).expand(6, 3, 3),
+        atol=1e-6,
         rtol=0,
     )
     for i in range(len(rig)):
@@ -386,7 +386,8 @@ def test_user_center_and_radius_are_honoured(write_transforms):
     assert both.normalization.rule == "user"
     np.testing.assert_allclose(both.to_world.numpy(), scale_matrix((1, 2, 3), 2.5), atol=1e-6)
     np.testing.assert_allclose(
-        both.c2w.numpy(), expected_normalized_c2w(rig.c2w, scale_matrix((1, 2, 3), 2.5)),
+        both.c2w.numpy(),
+        expected_normalized_c2w(rig.c2w, scale_matrix((1, 2, 3), 2.5)),
         atol=1e-5,
     )
     only_c = load_scene(root, split="all", center=(1.0, 2.0, 3.0)).normalization
@@ -412,8 +413,10 @@ def test_to_world_round_trip(write_transforms):
     torch.testing.assert_close(back, world, atol=1e-6, rtol=0)
     # Normalised points are world points shifted and scaled by the sphere.
     torch.testing.assert_close(
-        scene.world_to_normalized(world), (world - torch.tensor([0.3, -0.2, 0.5])) / 1.7,
-        atol=1e-6, rtol=0,
+        scene.world_to_normalized(world),
+        (world - torch.tensor([0.3, -0.2, 0.5])) / 1.7,
+        atol=1e-6,
+        rtol=0,
     )
     # to_world takes the normalised cameras back to the world cameras.
     cams = scene.normalized_to_world(scene.c2w[:, :3, 3].double())

@@ -80,7 +80,8 @@ def mesh_stats(path: Path) -> dict | None:
         "vertices": int(len(m.vertices)),
         "faces": int(len(m.faces)),
         "watertight": bool(m.is_watertight),
-        "components": int(len(m.split(only_watertight=False))) if len(m.faces) < 2_000_000
+        "components": int(len(m.split(only_watertight=False)))
+        if len(m.faces) < 2_000_000
         else None,
         "extent": [float(v) for v in np.ptp(m.vertices, axis=0)],
         "area": float(m.area),
@@ -91,8 +92,14 @@ def write_report(run_dir: Path) -> Path:
     """(Re)write the report of a run folder; returns the path of ``report.md``."""
     run_dir = Path(run_dir)
     train, val = read_log(run_dir)
-    cfg = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").is_file() else {}
-    data = json.loads((run_dir / "data.json").read_text()) if (run_dir / "data.json").is_file() else {}
+    cfg = (
+        json.loads((run_dir / "config.json").read_text())
+        if (run_dir / "config.json").is_file()
+        else {}
+    )
+    data = (
+        json.loads((run_dir / "data.json").read_text()) if (run_dir / "data.json").is_file() else {}
+    )
     has_plot = plot_curves(train, val, run_dir / "report_curves.png")
     mesh = mesh_stats(run_dir / "mesh.ply")
     metrics = {}
@@ -102,15 +109,28 @@ def write_report(run_dir: Path) -> Path:
         except json.JSONDecodeError:
             continue
     val_images = sorted((run_dir / "val").glob("*.png")) if (run_dir / "val").is_dir() else []
-    renders = sorted((run_dir / "render").glob("*_rgb.png"))[:3] if (run_dir / "render").is_dir() else []
+    renders = (
+        sorted((run_dir / "render").glob("*_rgb.png"))[:3] if (run_dir / "render").is_dir() else []
+    )
     last = train[-1] if train else {}
     summary = {
         "data": data,
         "preset": cfg.get("preset"),
         "steps": last.get("step"),
         "elapsed_s": last.get("elapsed_s"),
-        "final": {k: last.get(k) for k in ("loss", "rgb_l1", "eikonal", "curvature", "psnr",
-                                           "inv_s", "it_per_s", "rays_per_s")},
+        "final": {
+            k: last.get(k)
+            for k in (
+                "loss",
+                "rgb_l1",
+                "eikonal",
+                "curvature",
+                "psnr",
+                "inv_s",
+                "it_per_s",
+                "rays_per_s",
+            )
+        },
         "val_psnr": [(r["step"], r["val_psnr"]) for r in val],
         "mesh": mesh,
         "metrics": metrics,
@@ -133,16 +153,27 @@ def write_report(run_dir: Path) -> Path:
         lines += ["## Curves", "", "![curves](report_curves.png)", ""]
     if val_images:
         rel = val_images[-1].relative_to(run_dir)
-        lines += ["## Latest validation render", "", "ground truth | rgb | normals | depth", "",
-                  f"![validation]({rel})", ""]
+        lines += [
+            "## Latest validation render",
+            "",
+            "ground truth | rgb | normals | depth",
+            "",
+            f"![validation]({rel})",
+            "",
+        ]
     if renders:
         lines += ["## Renders", ""] + [f"![{p.stem}]({p.relative_to(run_dir)})" for p in renders]
         lines.append("")
     if mesh:
-        lines += ["## Mesh", "", "| file | vertices | faces | watertight | components | extent (world) |",
-                  "|---|---|---|---|---|---|",
-                  f"| {mesh['file']} | {mesh['vertices']} | {mesh['faces']} | {mesh['watertight']} "
-                  f"| {mesh['components']} | {' x '.join(f'{v:.3g}' for v in mesh['extent'])} |", ""]
+        lines += [
+            "## Mesh",
+            "",
+            "| file | vertices | faces | watertight | components | extent (world) |",
+            "|---|---|---|---|---|---|",
+            f"| {mesh['file']} | {mesh['vertices']} | {mesh['faces']} | {mesh['watertight']} "
+            f"| {mesh['components']} | {' x '.join(f'{v:.3g}' for v in mesh['extent'])} |",
+            "",
+        ]
     for name, m in metrics.items():
         lines += [f"## Metrics: {name}", "", "| metric | value |", "|---|---|"]
         for k, v in m.items():

@@ -54,8 +54,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"interrupted; continue with: neuralsurf fit --resume --output {run_dir}")
         return 130
     r = open_run(run_dir, cfg.device)
-    mesh = run_mesh(r, cfg.mesh_resolution, cfg.mesh_block, colors=True, keep_largest=False,
-                    progress=not args.quiet)
+    mesh = run_mesh(
+        r,
+        cfg.mesh_resolution,
+        cfg.mesh_block,
+        colors=True,
+        keep_largest=False,
+        progress=not args.quiet,
+    )
     save_mesh(mesh, run_dir / "mesh.ply")
     v, f = synthetic_shape(args.shape).gt_mesh(256)
     metrics = evaluate_geometry(mesh, Mesh(v, f, None), tau=0.01, samples=100_000)
@@ -63,8 +69,10 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(run_dir / "metrics_geometry.json", json.dumps(result, indent=2))
     report = write_report(run_dir)
     print(f"{summary['reason']} at step {summary['step']} ({summary['elapsed_s']:.0f} s)")
-    print(f"mesh {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices; Chamfer to the exact "
-          f"{args.shape}: {metrics.chamfer:.5f} (accuracy {metrics.accuracy:.5f}, completeness "
-          f"{metrics.completeness:.5f}), F-score@0.01 {metrics.fscore:.3f}")
+    print(
+        f"mesh {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices; Chamfer to the exact "
+        f"{args.shape}: {metrics.chamfer:.5f} (accuracy {metrics.accuracy:.5f}, completeness "
+        f"{metrics.completeness:.5f}), F-score@0.01 {metrics.fscore:.3f}"
+    )
     print(f"report: {report}")
     return 0

@@ -70,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         radius=args.radius,
         check_images=False,
     )
-    scenes = {s: build_scene(capture, split=s, **kwargs) for s in ("train", "test")}
+    splits = ("train",) if capture.splits and "test" not in capture.splits else ("train", "test")
+    scenes = {s: build_scene(capture, split=s, **kwargs) for s in splits}
     train = scenes["train"]
     K = capture.K
     norm = train.normalization
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         f"path           {capture.root}",
         f"format         {capture.format} ({capture.source})",
         f"views          {len(capture.names)} total: {len(train)} train, "
-        f"{len(scenes['test'])} test — {train.split_rule}",
+        f"{len(scenes['test']) if 'test' in scenes else 0} test — {train.split_rule}",
         f"resolution     {capture.width}x{capture.height}"
         + (
             f" -> {train.width}x{train.height} (downscale {args.downscale})"
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in capture.notes:
         lines.append(f"note           {note}")
-    for w in describe(train) + describe(scenes["test"]):
+    for w in [w for s in scenes.values() for w in describe(s)]:
         lines.append(f"warning        {w}")
     print("\n".join(lines))
     return 0

@@ -21,14 +21,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("render", help="render held-out views or an orbit of a trained run")
     p.add_argument("run", help="run folder written by 'neuralsurf fit'")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--split", choices=["train", "test", "all"], default=None,
-                   help="render the views of this split (default: test)")
-    g.add_argument("--orbit", type=int, metavar="N", help="render N views on a circle around "
-                   "the object and write orbit videos")
-    p.add_argument("--what", default="rgb,normal,depth",
-                   help="comma-separated outputs among rgb, normal, depth")
-    p.add_argument("--downscale", type=int, default=1,
-                   help="extra downscale on top of the run's (default 1)")
+    g.add_argument(
+        "--split",
+        choices=["train", "test", "all"],
+        default=None,
+        help="render the views of this split (default: test)",
+    )
+    g.add_argument(
+        "--orbit",
+        type=int,
+        metavar="N",
+        help="render N views on a circle around the object and write orbit videos",
+    )
+    p.add_argument(
+        "--what",
+        default="rgb,normal,depth",
+        help="comma-separated outputs among rgb, normal, depth",
+    )
+    p.add_argument(
+        "--downscale", type=int, default=1, help="extra downscale on top of the run's (default 1)"
+    )
     p.add_argument("--max-views", type=int, default=0, help="render at most this many views")
     p.add_argument("-o", "--output", help="output folder (default RUN/render)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -61,8 +73,9 @@ def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
     out = []
     for k in range(n):
         phi = 2 * math.pi * k / n
-        pos = dist * (math.cos(elev) * (math.cos(phi) * a + math.sin(phi) * b)
-                      + math.sin(elev) * up)
+        pos = dist * (
+            math.cos(elev) * (math.cos(phi) * a + math.sin(phi) * b) + math.sin(elev) * up
+        )
         z = -pos / pos.norm()
         x = torch.cross(z, -up, dim=0)
         x = x / x.norm()
@@ -85,14 +98,30 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 12) -> Path:
         return mp4
     except (ImportError, RuntimeError, ValueError, OSError):
         gif = path.with_suffix(".gif")
-        Image.fromarray(frames[0]).save(gif, save_all=True, append_images=[
-            Image.fromarray(f) for f in frames[1:]], duration=int(1000 / fps), loop=0)
+        Image.fromarray(frames[0]).save(
+            gif,
+            save_all=True,
+            append_images=[Image.fromarray(f) for f in frames[1:]],
+            duration=int(1000 / fps),
+            loop=0,
+        )
         return gif
 
 
-def render_camera(r: Run, K, c2w, width, height, distortion=None) -> ImageRender:
-    return render_view(r.model, K, c2w, width, height, r.field_state(), r.cfg.sampling,
-                       r.background_color, distortion, chunk=r.cfg.render_chunk)
+def render_camera(r: Run, K, c2w, width, height, distortion=None, occupancy=None) -> ImageRender:
+    return render_view(
+        r.model,
+        K,
+        c2w,
+        width,
+        height,
+        r.field_state(),
+        r.cfg.sampling,
+        r.background_color,
+        distortion,
+        chunk=r.cfg.render_chunk,
+        occupancy=occupancy,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,8 +143,9 @@ def run(args: argparse.Namespace) -> int:
         K[:2] /= ds
         w, h = train.width // ds, train.height // ds
         videos = {"rgb": [], "normal": []}
+        occ = r.occupancy()
         for k, c2w in enumerate(orbit_cameras(train.c2w, args.orbit)):
-            img = render_camera(r, K, c2w, w, h)
+            img = render_camera(r, K, c2w, w, h, occupancy=occ)
             rgb, shade = to_uint8(img.rgb), to_uint8(shaded_normals(img, c2w))
             Image.fromarray(rgb).save(out / f"orbit_{k:04d}_rgb.png")
             Image.fromarray(shade).save(out / f"orbit_{k:04d}_normal.png")
@@ -128,20 +158,25 @@ def run(args: argparse.Namespace) -> int:
     split = args.split or "test"
     scene = r.data.load(split, r.cfg.downscale)
     n = len(scene) if args.max_views <= 0 else min(len(scene), args.max_views)
+    occ = r.occupancy()
     for i in range(n):
         K = scene.K[i].clone()
         K[:2] /= ds
         dist = None if scene.distortion is None else scene.distortion[i]
-        img = render_camera(r, K, scene.c2w[i], scene.width // ds, scene.height // ds, dist)
+        img = render_camera(
+            r, K, scene.c2w[i], scene.width // ds, scene.height // ds, dist, occupancy=occ
+        )
         stem = Path(scene.image_names[i]).stem
         if "rgb" in what:
             Image.fromarray(to_uint8(img.rgb)).save(out / f"{stem}_rgb.png")
         if "normal" in what:
             Image.fromarray(to_uint8(normal_to_image(img.normal, scene.c2w[i]))).save(
-                out / f"{stem}_normal.png")
+                out / f"{stem}_normal.png"
+            )
         if "depth" in what:
             Image.fromarray(to_uint8(depth_to_image(img.depth, img.opacity))).save(
-                out / f"{stem}_depth.png")
+                out / f"{stem}_depth.png"
+            )
         print(f"view {i + 1}/{n}: {scene.image_names[i]}", flush=True)
     print(f"wrote {n} view(s) to {out}")
     return 0

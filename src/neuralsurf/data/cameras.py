@@ -108,6 +108,10 @@ def check_poses(c2w: np.ndarray, names: list[str], source: str) -> None:
     for i, m in enumerate(c2w):
         if not np.all(np.isfinite(m)):
             raise NeuralsurfError(f"{source}: pose of '{names[i]}' contains NaN or inf")
+        if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-6:
+            raise NeuralsurfError(
+                f"{source}: pose of '{names[i]}' has bottom row {m[3].tolist()}, expected [0, 0, 0, 1]"
+            )
         r = m[:3, :3]
         err = np.abs(r @ r.T - np.eye(3)).max()
         if err > 1e-3 or np.linalg.det(r) < 0:

@@ -7,6 +7,8 @@ frame and ``scale_mat_i`` maps the unit sphere onto the region of interest
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +43,27 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return K / K[2, 2], c2w
 
 
+def _similarity(m, label: str) -> np.ndarray:
+    """Check that ``m`` is world = s R p + t (s > 0, R a rotation), as the normalised frame needs."""
+    try:
+        m = np.asarray(m, np.float64)
+    except (TypeError, ValueError):
+        raise NeuralsurfError(f"{label} is not numeric") from None
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise NeuralsurfError(f"{label} must be a finite 4x4 matrix (got shape {m.shape})")
+    a = m[:3, :3]
+    s = np.cbrt(np.linalg.det(a))
+    if (
+        not s > 0
+        or np.abs(a @ a.T / s**2 - np.eye(3)).max() > 1e-4
+        or np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9
+    ):
+        raise NeuralsurfError(
+            f"{label} is not a similarity (uniform positive scale, rotation, translation)"
+        )
+    return m
+
+
 def _list_images(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in SUFFIXES)
 
@@ -57,7 +80,7 @@ def load(path: Path) -> Capture:
         raise NeuralsurfError(f"{where(image_dir)}: no images (.png/.jpg) in the folder")
     try:
         cams = dict(np.load(cam_file))
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise NeuralsurfError(f"cannot read {where(cam_file)}: {exc}") from None
     n = len(images)
     missing = [i for i in range(n) if f"world_mat_{i}" not in cams]
@@ -80,7 +103,14 @@ def load(path: Path) -> Capture:
     scale_mat = cams.get("scale_mat_0")
     Ks, c2ws = [], []
     for i in range(n):
-        world = np.asarray(cams[f"world_mat_{i}"], np.float64)
+        try:
+            world = np.asarray(cams[f"world_mat_{i}"], np.float64)
+        except (TypeError, ValueError):
+            raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' is not numeric") from None
+        if world.shape not in ((3, 4), (4, 4)):
+            raise NeuralsurfError(
+                f"{where(cam_file)}: 'world_mat_{i}' has shape {world.shape}, expected 4x4 or 3x4"
+            )
         if not np.all(np.isfinite(world)):
             raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' contains NaN or inf")
         if abs(np.linalg.det(world[:3, :3])) < 1e-12:
@@ -90,7 +120,7 @@ def load(path: Path) -> Capture:
         c2ws.append(c2w)
     region = None
     if scale_mat is not None:
-        scale_mat = np.asarray(scale_mat, np.float64)
+        scale_mat = _similarity(scale_mat, f"{where(cam_file)}: 'scale_mat_0'")
         region = Normalization("format", scale_mat, f"scale_mat_0 of {cam_file.name}")
     return Capture(
         format="neus",

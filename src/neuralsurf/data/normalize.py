@@ -103,9 +103,10 @@ def _estimate(capture: Capture) -> Normalization:
     radii = visible_radius(c2w, K, capture.width, capture.height, center)
     seen = float((radii > 0).mean())
     if seen >= 0.9 or capture.points is None or len(capture.points) < 10:
-        positive = radii[radii > 0]
+        dist = np.linalg.norm(c2w[:, :3, 3] - center, axis=1)
+        # A camera whose border passes (almost) through the centre bounds nothing useful.
+        positive = radii[radii > 1e-3 * dist]
         if len(positive) == 0:
-            dist = np.linalg.norm(c2w[:, :3, 3] - center, axis=1)
             r = 0.5 * float(np.min(dist))
             detail = "no camera sees the axes' meeting point; radius = half the nearest camera"
         else:

@@ -56,21 +56,30 @@ def _number(obj: dict, key: str, label: str) -> float | None:
     value = obj.get(key)
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    try:
+        number = float(value) if isinstance(value, int | float) else math.nan
+    except OverflowError:  # a JSON integer too large for a float
+        number = math.inf
+    if isinstance(value, bool) or not math.isfinite(number):
         raise NeuralsurfError(f"{label}: '{key}' must be a finite number, got {value!r}")
-    return float(value)
+    return number
 
 
 def _resolve_image(root: Path, file_path: object, label: str) -> Path:
     if not isinstance(file_path, str) or not file_path:
         raise NeuralsurfError(f"{label}: 'file_path' must be a non-empty string")
-    p = (root / file_path).resolve()
-    if p.suffix and p.is_file():
-        return p
-    for suffix in IMAGE_SUFFIXES:
-        candidate = p.with_name(p.name + suffix)
-        if candidate.is_file():
-            return candidate
+    try:
+        p = (root / file_path).resolve()
+        if p.suffix and p.is_file():
+            return p
+        for suffix in IMAGE_SUFFIXES if p.name else ():
+            candidate = p.with_name(p.name + suffix)
+            if candidate.is_file():
+                return candidate
+    except (OSError, ValueError) as exc:  # NUL bytes, names too long, unencodable names
+        raise NeuralsurfError(
+            f"{label}: 'file_path' {file_path!r} is not a usable path ({exc})"
+        ) from None
     return p
 
 
@@ -87,6 +96,9 @@ def _intrinsics(
         h, w = arr.shape[:2]
     fx, fy = get("fl_x"), get("fl_y")
     angle_x, angle_y = get("camera_angle_x"), get("camera_angle_y")
+    for key, angle in (("camera_angle_x", angle_x), ("camera_angle_y", angle_y)):
+        if angle is not None and not 0 < angle < math.pi:
+            raise NeuralsurfError(f"{label}: '{key}' must be in (0, pi) radians, got {angle}")
     if fx is None and angle_x is not None:
         fx = 0.5 * w / math.tan(0.5 * angle_x)
     if fy is None and angle_y is not None:
@@ -134,7 +146,7 @@ def load(path: Path) -> Capture:
             image_path = _resolve_image(root, frame.get("file_path"), f"{file}: {label}")
             try:
                 m = np.asarray(frame.get("transform_matrix"), dtype=np.float64)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 m = np.zeros(0)
             if m.shape == (3, 4):
                 m = np.vstack([m, [0, 0, 0, 1]])

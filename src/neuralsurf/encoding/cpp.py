@@ -31,9 +31,13 @@ def load_extension():
         from torch.utils.cpp_extension import load
 
         flags = ["-O3", "-fopenmp"]
-        _module = load(name="neuralsurf_hashgrid_cpu", sources=[str(SOURCE)],
-                       extra_cflags=flags, extra_ldflags=["-fopenmp"],
-                       verbose=os.environ.get("NEURALSURF_BUILD_VERBOSE") == "1")
+        _module = load(
+            name="neuralsurf_hashgrid_cpu",
+            sources=[str(SOURCE)],
+            extra_cflags=flags,
+            extra_ldflags=["-fopenmp"],
+            verbose=os.environ.get("NEURALSURF_BUILD_VERBOSE") == "1",
+        )
     except Exception as exc:  # noqa: BLE001 - any build failure means: use the reference
         _failed = str(exc).strip().splitlines()[-1] if str(exc).strip() else repr(exc)
         warnings.warn(
@@ -67,5 +71,10 @@ def hash_encode_cpu(x, table, resolutions, dense, level_mask=None) -> torch.Tens
     """Same contract as :func:`neuralsurf.encoding.hashgrid.hash_encode`; no gradient to x."""
     if level_mask is None:
         level_mask = torch.ones(table.shape[0])
-    return _HashEncodeCPU.apply(x.detach().float().contiguous(), table, resolutions, dense,
-                                level_mask.detach().float().cpu())
+    return _HashEncodeCPU.apply(
+        x.detach().float().contiguous(),
+        table,
+        resolutions,
+        dense,
+        level_mask.detach().float().cpu(),
+    )

@@ -131,8 +131,7 @@ class HashGrid(nn.Module):
                 return hash_encode_cpu(x, self.table, self.resolutions, self.dense, level_mask)
             case "auto":
                 if x.device.type == "cpu" and not x.requires_grad and load_extension():
-                    return hash_encode_cpu(x, self.table, self.resolutions, self.dense,
-                                           level_mask)
+                    return hash_encode_cpu(x, self.table, self.resolutions, self.dense, level_mask)
                 return hash_encode(x, self.table, self.resolutions, self.dense, level_mask)
             case other:
                 raise ValueError(f"unknown hash-grid backend '{other}'")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -15,32 +16,19 @@ from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import PointCloud
 
-# Point-triangle pairs evaluated at once: bounds the temporaries to ~100 MB.
-PAIRS = 1 << 18
+# Point-triangle pairs evaluated at once: keeps the ~40 temporaries of the distance kernel in
+# cache (measured fastest); candidate lists are gathered in batches of BALL pairs.
+PAIRS = 1 << 16
+BALL = 1 << 22
 FIRST_K = 8
 
 
 def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...i->...", x, y)
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
 
 
-def _segment_dist2(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    den = _dot(ab, ab)
-    t = np.clip(_dot(p - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    d = p - (a + t[..., None] * ab)
-    return _dot(d, d)
-
-
-def closest_point_on_triangle(
-    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
-) -> np.ndarray:
-    """Closest points (M, 3) on triangles (a, b, c) to points p, all (M, 3) float64.
-
-    Ericson, Real-Time Collision Detection, 5.1.5: classify p against the Voronoi regions of
-    the vertices, then the edges, then the face. Degenerate triangles (zero area) that reach
-    the face region are handled as their three edges.
-    """
+def _closest_soa(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points (3, M) on triangles (a, b, c) to points p, all (3, M) float64."""
     ab, ac = b - a, c - a
     ap, bp, cp = p - a, p - b, p - c
     d1, d2 = _dot(ab, ap), _dot(ac, ap)
@@ -54,80 +42,126 @@ def closest_point_on_triangle(
         return num / np.where(den != 0, den, 1.0)
 
     denom = va + vb + vc
+    v, w = ratio(vb, denom), ratio(vc, denom)
+    face = np.ones(len(v), dtype=bool)
     e_bc = ratio(d4 - d3, (d4 - d3) + (d5 - d6))
-    regions = [
-        (d1 <= 0) & (d2 <= 0),  # vertex A
-        (d3 >= 0) & (d4 <= d3),  # vertex B
-        (vc <= 0) & (d1 >= 0) & (d3 <= 0),  # edge AB
-        (d6 >= 0) & (d5 <= d6),  # vertex C
-        (vb <= 0) & (d2 >= 0) & (d6 <= 0),  # edge AC
-        (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),  # edge BC
-    ]
-    v = np.select(regions, [0.0, 1.0, ratio(d1, d1 - d3), 0.0, 0.0, 1.0 - e_bc], ratio(vb, denom))
-    w = np.select(regions, [0.0, 0.0, 0.0, 1.0, ratio(d2, d2 - d6), e_bc], ratio(vc, denom))
-    q = a + v[..., None] * ab + w[..., None] * ac
-    bad = ~np.any(regions, axis=0) & ~(denom > 0)
+    # Regions in reverse order of Ericson's tests, so that the earlier tests win.
+    regions = (
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), 1.0 - e_bc, e_bc),  # edge BC
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), 0.0, ratio(d2, d2 - d6)),  # edge AC
+        ((d6 >= 0) & (d5 <= d6), 0.0, 1.0),  # vertex C
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), ratio(d1, d1 - d3), 0.0),  # edge AB
+        ((d3 >= 0) & (d4 <= d3), 1.0, 0.0),  # vertex B
+        ((d1 <= 0) & (d2 <= 0), 0.0, 0.0),  # vertex A
+    )
+    for inside, rv, rw in regions:
+        v = np.where(inside, rv, v)
+        w = np.where(inside, rw, w)
+        face &= ~inside
+    q = a + v * ab + w * ac
+    bad = face & ~(denom > 0)
     if np.any(bad):
-        q[bad] = _closest_on_edges(p[bad], a[bad], b[bad], c[bad])
+        q[:, bad] = _closest_on_edges(p[:, bad], a[:, bad], b[:, bad], c[:, bad])
     return q
 
 
 def _closest_on_edges(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    best = np.full(len(p), np.inf)
+    """Closest points (3, M) on the three edges of (degenerate) triangles."""
+    best = np.full(p.shape[1], np.inf)
     q = np.empty_like(p)
     for s, e in ((a, b), (b, c), (c, a)):
         se = e - s
         den = _dot(se, se)
         t = np.clip(_dot(p - s, se) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-        x = s + t[:, None] * se
+        x = s + t * se
         d = _dot(p - x, p - x)
         better = d < best
         best[better] = d[better]
-        q[better] = x[better]
+        q[:, better] = x[:, better]
     return q
+
+
+def closest_point_on_triangle(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Closest points (M, 3) on triangles (a, b, c) to points p, all (M, 3) float64.
+
+    Ericson, Real-Time Collision Detection, 5.1.5: classify p against the Voronoi regions of
+    the vertices, then the edges, then the face. Degenerate (zero-area) triangles that reach
+    the face region are measured as their three edges.
+    """
+    soa = [np.ascontiguousarray(np.asarray(x, dtype=np.float64).T) for x in (p, a, b, c)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _closest_soa(*soa).T
 
 
 def triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Distances (M,) from points p (M, 3) to triangles tri (M, 3, 3)."""
     q = closest_point_on_triangle(p, tri[:, 0], tri[:, 1], tri[:, 2])
-    return np.sqrt(_dot(p - q, p - q))
+    return np.linalg.norm(np.asarray(p) - q, axis=1)
+
+
+def _pair_distance(
+    points: np.ndarray, corners: tuple[np.ndarray, ...], pi: np.ndarray, ti: np.ndarray
+) -> np.ndarray:
+    """Distances (M,) between points[:, pi] and triangles ti; points and corners (3, N)."""
+    out = np.empty(len(pi))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for s in range(0, len(pi), PAIRS):
+            i, t = pi[s : s + PAIRS], ti[s : s + PAIRS]
+            p = points[:, i]
+            q = _closest_soa(p, *(x[:, t] for x in corners))
+            out[s : s + len(i)] = np.sqrt(_dot(p - q, p - q))
+    return out
 
 
 def _search_group(
     points: np.ndarray,
     best: np.ndarray,
-    tri: np.ndarray,
+    corners: tuple[np.ndarray, ...],
     radius: float,
     upper_bound: float,
 ) -> None:
-    """Lower ``best`` (P,) to the distance to the nearest triangle of tri (T, 3, 3), exactly.
+    """Lower ``best`` (P,) to the distance to the nearest triangle of the group, exactly.
 
-    Nearest centroids are visited in order, doubling k; a point is done once its k-th nearest
-    centroid is farther than best + radius, since a triangle lies within ``radius`` of its
-    centroid, so |p - centroid| <= dist(p, triangle) + radius.
+    points: (3, P); corners: three (3, T) arrays. A triangle lies within ``radius`` of its
+    centroid, so it can be nearer than ``best`` only if its centroid is within best + radius:
+    the k nearest centroids give a first ``best``, then a ball query of that radius gives
+    every remaining candidate.
     """
-    tree = cKDTree(tri.mean(1))
-    n = len(tri)
-    todo = np.arange(len(points))
-    k_done, k = 0, min(FIRST_K, n)
-    while todo.size:
-        step = max(1, PAIRS // k)
-        left = []
-        for s in range(0, todo.size, step):
-            ids = todo[s : s + step]
-            dc, it = tree.query(points[ids], k=k, workers=-1)
-            dc, it = dc.reshape(len(ids), k), it.reshape(len(ids), k)
-            new = it[:, k_done:]
-            p = np.repeat(points[ids], new.shape[1], axis=0)
-            d = triangle_distance(p, tri[new.reshape(-1)]).reshape(new.shape)
-            best[ids] = np.minimum(best[ids], d.min(1))
-            if k < n:
-                bound = np.minimum(best[ids], upper_bound) + radius
-                left.append(ids[dc[:, -1] <= bound * (1 + 1e-9) + 1e-12])
-        if k == n or not left:
-            break
-        todo = np.concatenate(left)
-        k_done, k = k, min(2 * k, n)
+    centroids = (corners[0] + corners[1] + corners[2]).T / 3
+    tree = cKDTree(centroids)
+    n = len(centroids)
+    k = min(FIRST_K, n)
+    pts = points.T
+    dc, it = tree.query(pts, k=k, workers=-1)
+    dc, it = dc.reshape(len(pts), k), it.reshape(len(pts), k)
+    pi = np.repeat(np.arange(len(pts)), k)
+    d = _pair_distance(points, corners, pi, it.reshape(-1)).reshape(-1, k)
+    np.minimum(best, d.min(1), out=best)
+    if k == n:
+        return
+    reach = np.minimum(best, upper_bound) + radius
+    reach = reach * (1 + 1e-9) + 1e-12
+    todo = np.flatnonzero(dc[:, -1] <= reach)
+    if todo.size == 0:
+        return
+    counts = tree.query_ball_point(pts[todo], reach[todo], return_length=True, workers=-1)
+    todo, counts = todo[counts > 0], counts[counts > 0]
+    ends = np.cumsum(counts)
+    start = 0
+    while start < todo.size:
+        base = ends[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(ends, base + BALL, side="right")))
+        ids = todo[start:stop]
+        lists = tree.query_ball_point(pts[ids], reach[ids], return_sorted=False, workers=-1)
+        total = int(ends[stop - 1] - base)
+        ti = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=total)
+        pi = np.repeat(ids, counts[start:stop])
+        d = _pair_distance(points, corners, pi, ti)
+        seg = np.minimum.reduceat(d, np.r_[0, np.cumsum(counts[start:stop])[:-1]])
+        best[ids] = np.minimum(best[ids], seg)
+        start = stop
 
 
 def point_to_mesh_distance(
@@ -135,23 +169,26 @@ def point_to_mesh_distance(
 ) -> np.ndarray:
     """Exact Euclidean distance (P,) from points (P, 3) to the triangles of ``mesh``.
 
-    Triangles are grouped by their centroid-to-vertex radius (each group's radii within a
-    factor 4) so a few large triangles do not widen every point's search; each group is
-    searched with a k-d tree over centroids (see ``_search_group``). With ``upper_bound``,
+    Triangles are grouped by their centroid-to-vertex radius (radii within a factor 4 in a
+    group) so a few large triangles do not widen every point's search; each group is searched
+    with a k-d tree over its centroids (see ``_search_group``). Cost: about the number of
+    triangles within (distance + triangle radius) of each point, so near-surface points are
+    cheap and points far from a finely tessellated surface cost more. With ``upper_bound``,
     distances up to it are exact and larger ones are only guaranteed to exceed it.
     """
-    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3).T)
     if len(mesh.faces) == 0:
         raise NeuralsurfError("cannot measure distances to a mesh with no faces")
     tri = mesh.vertices[mesh.faces]
     radius = np.linalg.norm(tri - tri.mean(1, keepdims=True), axis=2).max(1)
     floor = max(float(radius.max()) * 1e-6, 1e-300)
     group = np.floor(np.log(np.maximum(radius, floor)) / np.log(4.0)).astype(np.int64)
-    best = np.full(len(points), np.inf)
+    best = np.full(points.shape[1], np.inf)
     ub = math.inf if upper_bound is None else float(upper_bound)
     for g in np.unique(group):
         sel = group == g
-        _search_group(points, best, tri[sel], float(radius[sel].max()), ub)
+        corners = tuple(np.ascontiguousarray(tri[sel, j].T) for j in range(3))
+        _search_group(points, best, corners, float(radius[sel].max()), ub)
     return best
 
 

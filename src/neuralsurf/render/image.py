@@ -8,6 +8,7 @@ import torch
 
 from neuralsurf.data.cameras import camera_rays
 from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
 
 
@@ -33,6 +34,7 @@ def render_view(
     background_color: torch.Tensor | None,
     distortion: torch.Tensor | None = None,
     chunk: int = 1024,
+    occupancy: OccupancyGrid | None = None,
 ) -> ImageRender:
     """Render a camera (K (3,3), c2w (4,4) in the normalised frame) at width x height."""
     device = next(model.parameters()).device

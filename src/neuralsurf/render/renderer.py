@@ -15,6 +15,7 @@ from neuralsurf.render.neus import (
     upsample_alpha,
     weights_from_alpha,
 )
+from neuralsurf.render.occupancy import OccupancyGrid
 
 
 @dataclass
@@ -27,6 +28,13 @@ class SamplingConfig:
     """Rounds of hierarchical NeuS importance sampling (fixed inv_s = 64 * 2^round)."""
     importance: int = 16
     """Samples added per round."""
+    occupancy_res: int = 0
+    """Resolution of the empty-space-skipping occupancy grid (0: off, sample the whole
+    sphere as the official code does)."""
+    occupancy_every: int = 16
+    """Steps between occupancy-grid refreshes from the SDF."""
+    occupancy_margin: float = 2.0
+    """A cell is occupied when |SDF| at its centre is below this many cell diagonals."""
 
 
 @dataclass
@@ -47,10 +55,11 @@ class RenderOutput:
     depth: torch.Tensor  # (R,) expected distance along the ray (object samples)
     normal: torch.Tensor  # (R, 3) weighted unit normals
     opacity: torch.Tensor  # (R,) sum of object weights
-    weights: torch.Tensor  # (R, S)
-    gradient: torch.Tensor  # (R, S, 3)
-    laplacian: torch.Tensor | None  # (R, S)
-    valid: torch.Tensor  # (R, S) bool: sample inside the sphere on a ray that hits it
+    weights: torch.Tensor  # (A, S) for the A sampled rays
+    gradient: torch.Tensor  # (A, S, 3)
+    laplacian: torch.Tensor | None  # (A, S)
+    valid: torch.Tensor  # (A, S) bool: sample inside the sphere on a ray that hits it
+    ray_index: torch.Tensor  # (A,) the rays that were sampled (all of them without occupancy)
 
 
 def _sample_depths(
@@ -127,48 +136,67 @@ def render_rays(
     image_index: torch.Tensor | None = None,
     perturb: bool = True,
     laplacian: bool = True,
+    occupancy: OccupancyGrid | None = None,
 ) -> RenderOutput:
     """Render rays (R, 3) in the normalised frame.
 
     background_color: (3,) composited behind the object when the model has no background
-    network (a scene with a known background); image_index: (R,) for appearance codes.
+    network (a scene with a known background); image_index: (R,) for appearance codes;
+    occupancy: skip empty space (rays crossing no occupied cell get no object samples).
+    Per-sample outputs cover only the rays that were sampled (``RenderOutput.ray_index``).
     """
     n_rays = rays_o.shape[0]
     near, far, hit = sphere_intersection(rays_o, rays_d)
-    z = _sample_depths(model, state, rays_o, rays_d, near, far, sampling, perturb)
+    if occupancy is not None:
+        near, far, hit = occupancy.intervals(rays_o, rays_d, near, far, hit)
+        sel = hit.nonzero()[:, 0]
+    else:
+        sel = torch.arange(n_rays, device=rays_o.device)
+    o, d, nr, fr = rays_o[sel], rays_d[sel], near[sel], far[sel]
+    n_sel = o.shape[0]
+    z = _sample_depths(model, state, o, d, nr, fr, sampling, perturb)
     n_samples = z.shape[1]
-    sample_dist = ((far - near) / sampling.coarse)[:, None]
+    sample_dist = ((fr - nr) / sampling.coarse)[:, None]
     dists = torch.cat([z[:, 1:] - z[:, :-1], sample_dist], -1)
     mid = z + 0.5 * dists
-    pts = (rays_o[:, None] + rays_d[:, None] * mid[..., None]).reshape(-1, 3)
-    dirs = rays_d[:, None].expand(n_rays, n_samples, 3).reshape(-1, 3)
+    pts = (o[:, None] + d[:, None] * mid[..., None]).reshape(-1, 3)
+    dirs = d[:, None].expand(n_sel, n_samples, 3).reshape(-1, 3)
 
     def field(x: torch.Tensor):
         return model.sdf(x, state.level_mask)
 
     der = sdf_derivatives(field, pts, state.gradient_mode, state.eps, laplacian=laplacian)
-    sdf = der.sdf.reshape(n_rays, n_samples)
-    grad = der.gradient.reshape(n_rays, n_samples, 3)
+    sdf = der.sdf.reshape(n_sel, n_samples)
+    grad = der.gradient.reshape(n_sel, n_samples, 3)
     normals = torch.nn.functional.normalize(der.gradient, dim=-1)
-    img_idx = None if image_index is None else image_index[:, None].expand(n_rays, n_samples)
-    rgb = model.color(
-        pts, normals, dirs, der.feature, None if img_idx is None else img_idx.reshape(-1)
-    ).reshape(n_rays, n_samples, 3)
-    cos = (dirs * der.gradient).sum(-1).reshape(n_rays, n_samples)
+    img = None
+    if image_index is not None:
+        img = image_index[sel][:, None].expand(n_sel, n_samples).reshape(-1)
+    rgb = model.color(pts, normals, dirs, der.feature, img).reshape(n_sel, n_samples, 3)
+    cos = (dirs * der.gradient).sum(-1).reshape(n_sel, n_samples)
     alpha = neus_alpha(sdf, cos, dists, model.inv_s(), state.cos_anneal)
-    alpha = alpha * hit[:, None]
+    alpha = alpha * hit[sel][:, None]
     weights, trans = weights_from_alpha(alpha)
-    opacity = weights.sum(-1)
-    color = (weights[..., None] * rgb).sum(1)
-    rest = trans[:, -1:]
+
+    def scatter(values: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+        if occupancy is None:
+            return values
+        out = values.new_full((n_rays, *values.shape[1:]), fill)
+        return out.index_copy(0, sel, values)
+
+    color = scatter((weights[..., None] * rgb).sum(1))
+    rest = scatter(trans[:, -1:], 1.0)
     if model.background is not None:
-        t_exit = torch.where(hit, far, torch.zeros_like(far))
+        # The scenery starts where the ray leaves the unit sphere, whatever the occupancy.
+        _, sphere_far, sphere_hit = sphere_intersection(rays_o, rays_d)
+        t_exit = torch.where(sphere_hit, sphere_far, torch.zeros_like(far))
         bg = _background(model, rays_o, rays_d, t_exit, model.cfg.background.samples, perturb)
         color = color + rest * bg
     elif background_color is not None:
         color = color + rest * background_color.to(color)
-    normal = (weights[..., None] * normals.reshape(n_rays, n_samples, 3)).sum(1)
-    depth = (weights * mid).sum(-1)
-    lap = None if der.laplacian is None else der.laplacian.reshape(n_rays, n_samples)
-    valid = hit[:, None].expand(n_rays, n_samples)
-    return RenderOutput(color, depth, normal, opacity, weights, grad, lap, valid)
+    normal = scatter((weights[..., None] * normals.reshape(n_sel, n_samples, 3)).sum(1))
+    depth = scatter((weights * mid).sum(-1))
+    opacity = scatter(weights.sum(-1))
+    lap = None if der.laplacian is None else der.laplacian.reshape(n_sel, n_samples)
+    valid = hit[sel][:, None].expand(n_sel, n_samples)
+    return RenderOutput(color, depth, normal, opacity, weights, grad, lap, valid, sel)

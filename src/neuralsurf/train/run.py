@@ -10,6 +10,7 @@ import torch
 
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
 from neuralsurf.train.config import TrainConfig, from_dict
@@ -34,6 +35,15 @@ class Run:
         res = resolutions_of(self.model)
         values = step_values(self.cfg.schedule, self.step, res, growth_of(res))
         return field_state(self.model, self.cfg, values)
+
+    def occupancy(self) -> OccupancyGrid | None:
+        """An occupancy grid refreshed from the final SDF (faster renders), if the run used one."""
+        res = self.cfg.sampling.occupancy_res
+        if res <= 0:
+            return None
+        grid = OccupancyGrid(res, self.cfg.sampling.occupancy_margin, self.device)
+        grid.update(self.sdf_fn())
+        return grid
 
     def sdf_fn(self):
         state = self.field_state()

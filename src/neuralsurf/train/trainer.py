@@ -26,6 +26,7 @@ from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
+from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, render_rays
 from neuralsurf.train import losses
 from neuralsurf.train.checkpoint import (
@@ -146,6 +147,11 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.resolutions = resolutions_of(self.model)
         self.growth = growth_of(self.resolutions)
+        self.occupancy = None
+        if cfg.sampling.occupancy_res > 0:
+            self.occupancy = OccupancyGrid(
+                cfg.sampling.occupancy_res, cfg.sampling.occupancy_margin, self.device
+            )
         self.step = 0
         self.elapsed = 0.0
         if state is not None:
@@ -182,6 +188,7 @@ class Trainer:
                 "background_color": self.scene.background,
                 "to_world": self.scene.to_world.tolist(),
             },
+            "occupancy": None if self.occupancy is None else self.occupancy.occupied.cpu(),
             "rng": {
                 "torch": torch.get_rng_state(),
                 "generator": self.generator.get_state(),
@@ -201,6 +208,8 @@ class Trainer:
             ) from None
         self.step = int(state["step"])
         self.elapsed = float(state["elapsed"])
+        if self.occupancy is not None and state.get("occupancy") is not None:
+            self.occupancy.occupied = state["occupancy"].to(self.device)
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         self.generator.set_state(rng["generator"])
@@ -228,6 +237,8 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = cfg.schedule.lr * values.lr_factor
         state = field_state(self.model, cfg, values)
+        if self.occupancy is not None and self.step % cfg.sampling.occupancy_every == 0:
+            self.occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
         idx, pixels, rows = self.sample_batch()
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
@@ -277,6 +288,8 @@ class Trainer:
             "eps": values.eps,
             "curvature_weight": values.curvature_weight,
             "cos_anneal": values.cos_anneal,
+            "occupancy": 1.0 if self.occupancy is None else self.occupancy.fraction(),
+            "sampled_rays": float(out.ray_index.numel()),
         }
 
     # -- validation ------------------------------------------------------------------------

@@ -1,0 +1,319 @@
+"""NeuS rendering math on hand-computed cases, and rendering rays through small models."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.field.background import BackgroundConfig
+from neuralsurf.field.color import ColorConfig
+from neuralsurf.field.model import ModelConfig, NeuralSurface
+from neuralsurf.field.sdf import SDFConfig
+from neuralsurf.render.image import render_view
+from neuralsurf.render.neus import (
+    neus_alpha,
+    neus_alpha_from_ends,
+    sample_pdf,
+    sphere_intersection,
+    upsample_alpha,
+    weights_from_alpha,
+)
+from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+
+
+def plane_sections(t0: float, n: int, t_max: float = 1.0):
+    """Sections of [0, t_max] and the SDF f(t) = t0 - t of a plane seen head-on."""
+    edges = torch.linspace(0.0, t_max, n + 1, dtype=torch.float64)[None]
+    delta = edges[:, 1:] - edges[:, :-1]
+    mid = edges[:, :-1] + 0.5 * delta
+    return edges, mid, delta
+
+
+# -- alpha, weights, transmittance ---------------------------------------------------------
+
+
+def test_plane_alpha_matches_the_closed_form():
+    t0, inv_s = 0.6, 8.0
+    edges, mid, delta = plane_sections(t0, 40)
+    alpha = neus_alpha(t0 - mid, -torch.ones_like(mid), delta, inv_s, cos_anneal_ratio=1.0)
+    f_in, f_out = t0 - edges[:, :-1], t0 - edges[:, 1:]  # SDF at section entry and exit
+    phi_in, phi_out = torch.sigmoid(inv_s * f_in), torch.sigmoid(inv_s * f_out)
+    closed = (phi_in - phi_out) / phi_in
+    # The 1e-5 stabiliser shifts alpha by at most 1e-5 / Phi(f_in) (Phi >= 0.047 here).
+    torch.testing.assert_close(alpha, closed, rtol=0, atol=3e-4)
+    torch.testing.assert_close(alpha, neus_alpha_from_ends(t0 - edges, inv_s), rtol=0, atol=1e-12)
+    assert torch.all(alpha >= 0) and torch.all(alpha <= 1)
+
+
+@pytest.mark.parametrize(
+    "cos, ratio, slope",
+    [(-1.0, 0.0, -1.0), (0.0, 0.0, -0.5), (0.0, 1.0, 0.0), (-0.5, 0.5, -0.625), (0.8, 1.0, 0.0)],
+)
+def test_cos_annealing(cos, ratio, slope):
+    """Section ends are f_mid -/+ slope' * delta / 2 with the relaxed slope
+    -(relu(1/2 - cos/2) (1 - r) + relu(-cos) r)."""
+    sdf = torch.tensor([[0.3, 0.05, -0.02, -0.2]], dtype=torch.float64)
+    delta = torch.full_like(sdf, 0.04)
+    alpha = neus_alpha(sdf, torch.full_like(sdf, cos), delta, 30.0, ratio)
+    prev, nxt = sdf - slope * delta / 2, sdf + slope * delta / 2
+    p, n = torch.sigmoid(30.0 * prev), torch.sigmoid(30.0 * nxt)
+    expected = ((p - n + 1e-5) / (p + 1e-5)).clamp(0, 1)
+    torch.testing.assert_close(alpha, expected, rtol=0, atol=1e-12)
+
+
+def test_plane_weights_peak_at_the_plane():
+    t0, inv_s = 0.537, 500.0
+    edges, mid, delta = plane_sections(t0, 100)
+    alpha = neus_alpha(t0 - mid, -torch.ones_like(mid), delta, inv_s)
+    w, trans = weights_from_alpha(alpha)
+    assert int(w.argmax()) == 53  # the section [0.53, 0.54] holds the plane
+    assert abs(w.sum().item() - 1.0) < 1e-2
+    assert abs((w * mid).sum().item() - t0) < 0.01
+    assert trans.shape == (1, 101) and trans[0, 0] == 1
+    assert trans[0, -1] < 1e-6
+
+
+def test_weights_and_transmittance_of_known_alphas():
+    alpha = torch.tensor([[0.0, 0.5, 0.0, 0.25, 1.0, 0.3], [0.1] * 6], dtype=torch.float64)
+    w, trans = weights_from_alpha(alpha)
+    t_expected = torch.tensor(
+        [[1.0, 1.0, 0.5, 0.5, 0.375, 0.0, 0.0], [0.9**k for k in range(7)]], dtype=torch.float64
+    )
+    torch.testing.assert_close(trans, t_expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(w, alpha * t_expected[:, :-1], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("case", ["known", "plane", "transparent"])
+def test_light_is_conserved(case):
+    """T_0 = 1 >= T_1 >= ... and sum_i w_i + T_S = 1: a ray never gains light. With alpha = 0
+    everywhere T stays exactly 1 and every weight is 0."""
+    if case == "known":
+        alpha = torch.tensor([[0.0, 0.5, 0.0, 0.25, 1.0, 0.3], [0.1] * 6], dtype=torch.float64)
+    elif case == "plane":
+        edges, mid, delta = plane_sections(0.537, 100)
+        alpha = neus_alpha(0.537 - mid, -torch.ones_like(mid), delta, 500.0)
+    else:
+        alpha = torch.zeros(3, 64, dtype=torch.float64)
+    w, trans = weights_from_alpha(alpha)
+    assert torch.all(trans[:, 0] == 1)
+    assert torch.all(trans[:, 1:] <= trans[:, :-1]), "transmittance grows along the ray"
+    assert torch.all(w.sum(-1) <= 1.0 + 1e-12), f"weights sum to {w.sum(-1).max().item()!r}"
+    torch.testing.assert_close(
+        w.sum(-1) + trans[:, -1], torch.ones(len(alpha), dtype=torch.float64), rtol=0, atol=1e-12
+    )
+    if case == "transparent":
+        assert torch.all(w == 0) and torch.all(trans == 1)
+
+
+def test_upsample_alpha_on_a_plane_and_a_receding_surface():
+    z = torch.linspace(0.0, 1.0, 33)[None]
+    t0, inv_s = 0.41, 64.0
+    torch.testing.assert_close(
+        upsample_alpha(z, t0 - z, inv_s), neus_alpha_from_ends(t0 - z, inv_s), atol=1e-6, rtol=0
+    )
+    # Outside and moving away from a surface (SDF growing): the slope is clamped to 0, so the
+    # sampler sees nothing there.
+    assert upsample_alpha(z, z + 0.05, inv_s).max() < 1e-4
+
+
+# -- ray-sphere intersection ---------------------------------------------------------------
+
+
+def test_sphere_intersection_by_hand():
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 2.0, -3.0], [0.0, 0.0, 0.5], [0.0, 0.0, 3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    near, far, hit = sphere_intersection(o, d)
+    assert hit.tolist() == [True, False, True, False]  # hit, miss, inside, sphere behind
+    torch.testing.assert_close(near[[0, 2]], torch.tensor([2.0, 0.0]))
+    torch.testing.assert_close(far[[0, 2]], torch.tensor([4.0, 0.5]))
+    assert near[1] == far[1]
+    # Oblique: from (0, 0.6, -3) along +z the chord has half-length 0.8.
+    near, far, hit = sphere_intersection(torch.tensor([[0.0, 0.6, -3.0]]), d[:1])
+    torch.testing.assert_close(torch.stack([near, far], -1), torch.tensor([[2.2, 3.8]]))
+    near, far, hit = sphere_intersection(o[:1], d[:1], radius=2.0)
+    torch.testing.assert_close(torch.stack([near, far], -1), torch.tensor([[1.0, 5.0]]))
+
+
+# -- importance sampling -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_sample_pdf_follows_the_weights(deterministic):
+    torch.manual_seed(0)
+    bins = torch.linspace(0.0, 1.0, 11).expand(2, 11).contiguous()
+    weights = torch.zeros(2, 10)
+    weights[0, 6] = 1.0
+    weights[1, 2], weights[1, 7] = 0.25, 0.75
+    n = 40 if deterministic else 4000
+    s = sample_pdf(bins, weights, n, deterministic)
+    assert s.shape == (2, n)
+    assert torch.all((s[0] >= 0.6) & (s[0] <= 0.7))
+    in2 = ((s[1] >= 0.2) & (s[1] <= 0.3)).float().mean()
+    in7 = ((s[1] >= 0.7) & (s[1] <= 0.8)).float().mean()
+    assert abs(in2 - 0.25) < 0.03 and abs(in7 - 0.75) < 0.03 and in2 + in7 > 0.99
+    if deterministic:
+        assert torch.all(s[:, 1:] >= s[:, :-1])
+
+
+def test_sample_pdf_with_uniform_weights_is_uniform():
+    bins = torch.linspace(2.0, 4.0, 9)[None]
+    s = sample_pdf(bins, torch.ones(1, 8), 8, deterministic=True)
+    torch.testing.assert_close(s, torch.linspace(2.125, 3.875, 8)[None], atol=1e-4, rtol=0)
+
+
+# -- rendering through models --------------------------------------------------------------
+
+TINY = ModelConfig(
+    sdf=SDFConfig(
+        grid=HashGridConfig(4, 2, 12, 8, 64, backend="torch"), hidden=32, layers=1, feature_dim=8
+    ),
+    color=ColorConfig(hidden=16, layers=1, sh_degree=3),
+    background=BackgroundConfig(samples=8, freqs=4, hidden=16, layers=2),
+)
+SAMPLING = SamplingConfig(coarse=16, importance_rounds=2, importance=8)
+N_SAMPLES = 16 + 2 * 8
+BG = torch.tensor([0.2, 0.4, 0.9])
+
+
+def state(gradient_mode="tetra4", eps: float = 1.0 / 16) -> FieldState:
+    return FieldState(torch.tensor([1.0, 1.0, 0.0, 0.0]), eps, 1.0, gradient_mode)
+
+
+def rays() -> tuple[torch.Tensor, torch.Tensor]:
+    """Through the centre, off-centre, a miss, and from inside the sphere."""
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.1, 0.2, -3.0], [0.0, 2.0, -3.0], [0.0, 0.0, 0.8]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    return o, d
+
+
+def tiny_model(background: bool = False, appearance: int = 0) -> NeuralSurface:
+    torch.manual_seed(0)
+    cfg = ModelConfig(
+        sdf=TINY.sdf,
+        color=ColorConfig(hidden=16, layers=1, appearance_dim=appearance),
+        background=TINY.background,
+    )
+    return NeuralSurface(cfg, n_images=3, background=background)
+
+
+class AnalyticSphere(nn.Module):
+    """Stands in for the SDF network: exactly |x| - 0.5, and a zero feature."""
+
+    def __init__(self, feature_dim: int):
+        super().__init__()
+        self.feature_dim = feature_dim
+        self.grid = None
+
+    def forward(self, x, level_mask=None):
+        return x.norm(dim=-1) - 0.5, x.new_zeros(x.shape[0], self.feature_dim)
+
+    def sdf(self, x, level_mask=None):
+        return self.forward(x)[0]
+
+
+def sphere_model() -> NeuralSurface:
+    model = tiny_model()
+    model.sdf = AnalyticSphere(TINY.sdf.feature_dim)
+    with torch.no_grad():
+        model.variance.fill_(0.7)  # inv_s = e^7 ~ 1100: a sharp surface
+    return model
+
+
+def check_shapes(out, n_rays: int, n_samples: int) -> None:
+    assert out.rgb.shape == (n_rays, 3) and out.normal.shape == (n_rays, 3)
+    assert out.depth.shape == (n_rays,) and out.opacity.shape == (n_rays,)
+    assert out.weights.shape == (n_rays, n_samples)
+    assert out.gradient.shape == (n_rays, n_samples, 3)
+    assert out.valid.shape == (n_rays, n_samples) and out.valid.dtype == torch.bool
+    for t in (out.rgb, out.depth, out.normal, out.opacity, out.weights, out.gradient):
+        assert torch.isfinite(t).all()
+    # (Light conservation itself is checked exactly in test_light_is_conserved.)
+    assert torch.all(out.opacity >= 0) and torch.all(out.opacity <= 1 + 1e-5)
+    assert torch.all(out.rgb >= 0) and torch.all(out.rgb <= 1 + 1e-5)
+
+
+def test_render_an_analytic_sphere():
+    o, d = rays()
+    out = render_rays(sphere_model(), o, d, state(eps=1e-3), SAMPLING, BG, perturb=False)
+    check_shapes(out, 4, N_SAMPLES)
+    assert out.laplacian.shape == (4, N_SAMPLES)
+    assert out.valid[:, 0].tolist() == [True, True, False, True]
+    # Centre ray: surface at t = 3 - 0.5, normal facing the camera.
+    assert abs(out.depth[0].item() - 2.5) < 0.02
+    off_centre = 3.0 - (0.25 - 0.05) ** 0.5
+    assert abs(out.depth[1].item() - off_centre) < 0.02
+    assert out.opacity[:2].min() > 0.99 and out.opacity[2] == 0
+    torch.testing.assert_close(out.normal[0], torch.tensor([0.0, 0.0, -1.0]), atol=0.02, rtol=0)
+    # The analytic SDF is an exact distance: unit gradients where the weights are.
+    g = out.gradient.norm(dim=-1)[out.weights > 0.01]
+    assert len(g) > 0
+    torch.testing.assert_close(g, torch.ones_like(g), atol=0.01, rtol=0)
+
+
+def test_missed_ray_shows_exactly_the_background():
+    o, d = rays()
+    out = render_rays(sphere_model(), o, d, state(), SAMPLING, BG, perturb=False)
+    assert out.opacity[2] == 0
+    assert torch.equal(out.rgb[2], BG), f"{out.rgb[2].tolist()} != {BG.tolist()}"
+
+
+@pytest.mark.parametrize("mode", ["tetra4", "central6", "analytical"])
+def test_render_rays_on_a_tiny_model(mode):
+    model = tiny_model()
+    with torch.no_grad():  # the geometric init silences the encoding; wake it up
+        model.sdf.linears[0].weight[:, 3:].normal_(0.0, 0.1)
+    o, d = rays()
+    out = render_rays(model, o, d, state(mode), SAMPLING, BG, perturb=True)
+    check_shapes(out, 4, N_SAMPLES)
+    assert out.laplacian.shape == (4, N_SAMPLES)
+    assert out.opacity[2] == 0
+    torch.testing.assert_close(out.rgb[2], BG)
+    loss = (
+        out.rgb.sum() + ((out.gradient.norm(dim=-1) - 1) ** 2).mean() + out.laplacian.abs().mean()
+    )
+    loss.backward()
+    assert model.sdf.grid.table.grad.abs().sum() > 0
+    assert model.variance.grad is not None
+    assert all(p.grad is not None for p in model.color.parameters())
+
+
+def test_render_without_laplacian_and_with_appearance():
+    model = tiny_model(appearance=4)
+    o, d = rays()
+    idx = torch.tensor([0, 2, 1, 0])
+    out = render_rays(
+        model, o, d, state(), SAMPLING, BG, image_index=idx, perturb=False, laplacian=False
+    )
+    check_shapes(out, 4, N_SAMPLES)
+    assert out.laplacian is None
+
+
+def test_render_with_the_background_network():
+    model = tiny_model(background=True)
+    o, d = rays()
+    out = render_rays(model, o, d, state(), SAMPLING, BG, perturb=True)
+    check_shapes(out, 4, N_SAMPLES)
+    # A miss sees only the background network (not the fixed colour).
+    with torch.no_grad():
+        again = render_rays(model, o, d, state(), SAMPLING, None, perturb=False)
+    assert not torch.allclose(again.rgb[2], BG)
+    torch.testing.assert_close(out.rgb[2], again.rgb[2], atol=0.05, rtol=0)
+    out.rgb.sum().backward()
+    assert all(p.grad is not None for p in model.background.parameters())
+
+
+def test_render_view_shapes_and_background():
+    model = sphere_model()
+    K = torch.tensor([[8.0, 0.0, 3.0], [0.0, 8.0, 2.5], [0.0, 0.0, 1.0]])
+    c2w = torch.eye(4)
+    c2w[2, 3] = -3.0  # OpenCV camera on -z looking along +z at the origin
+    r = render_view(model, K, c2w, 6, 5, state(), SAMPLING, torch.ones(3), chunk=7)
+    assert r.rgb.shape == (5, 6, 3) and r.normal.shape == (5, 6, 3)
+    assert r.depth.shape == (5, 6) and r.opacity.shape == (5, 6)
+    assert r.rgb.min() >= 0 and r.rgb.max() <= 1
+    # The centre pixel sees the sphere, a corner pixel misses the unit sphere: white.
+    assert r.opacity[2, 3] > 0.99 and abs(r.depth[2, 3].item() - 2.5) < 0.05
+    assert r.opacity[0, 0] == 0
+    torch.testing.assert_close(r.rgb[0, 0], torch.ones(3))
