@@ -20,6 +20,7 @@ from neuralsurf.render.neus import (
     upsample_alpha,
     weights_from_alpha,
 )
+from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
 
 
@@ -227,6 +228,7 @@ def check_shapes(out, n_rays: int, n_samples: int) -> None:
     assert out.weights.shape == (n_rays, n_samples)
     assert out.gradient.shape == (n_rays, n_samples, 3)
     assert out.valid.shape == (n_rays, n_samples) and out.valid.dtype == torch.bool
+    assert torch.equal(out.ray_index, torch.arange(n_rays))  # no occupancy: every ray sampled
     for t in (out.rgb, out.depth, out.normal, out.opacity, out.weights, out.gradient):
         assert torch.isfinite(t).all()
     # (Light conservation itself is checked exactly in test_light_is_conserved.)
@@ -302,6 +304,27 @@ def test_render_with_the_background_network():
     torch.testing.assert_close(out.rgb[2], again.rgb[2], atol=0.05, rtol=0)
     out.rgb.sum().backward()
     assert all(p.grad is not None for p in model.background.parameters())
+
+
+def test_render_with_an_occupancy_grid():
+    """Rays crossing no occupied cell get no samples; the others render as before."""
+    model = sphere_model()
+    grid = OccupancyGrid(32, margin=2.0)
+    grid.update(model.sdf.sdf)
+    o, d = rays()
+    o = torch.cat([o, torch.tensor([[0.0, 0.9, -3.0]])])  # in the unit sphere, 0.4 from the surface
+    d = torch.cat([d, torch.tensor([[0.0, 0.0, 1.0]])])
+    s = state(eps=1e-3)
+    out = render_rays(model, o, d, s, SAMPLING, BG, perturb=False, occupancy=grid)
+    ref = render_rays(model, o, d, s, SAMPLING, BG, perturb=False)
+    assert out.ray_index.tolist() == [0, 1]
+    assert out.weights.shape == (2, N_SAMPLES) and out.gradient.shape == (2, N_SAMPLES, 3)
+    assert out.rgb.shape == (5, 3) and out.opacity.shape == (5,)
+    torch.testing.assert_close(out.depth[:2], ref.depth[:2], atol=0.01, rtol=0)
+    assert abs(out.depth[0].item() - 2.5) < 0.01 and out.opacity[:2].min() > 0.99
+    assert torch.all(out.opacity[2:] == 0)
+    for i in (2, 3, 4):
+        torch.testing.assert_close(out.rgb[i], BG, rtol=0, atol=0)
 
 
 def test_render_view_shapes_and_background():

@@ -103,7 +103,9 @@ def test_build_time(name):
     scene.images  # noqa: B018 - every view rendered
     elapsed = time.perf_counter() - start
     assert len(scene) == 32 and scene.width == scene.height == 64
-    assert elapsed < 10.0, f"{name}: 32 views at 64x64 took {elapsed:.1f} s"
+    # Measured 0.3-0.4 s alone on 2 cores; the bound only catches a real regression (e.g. a
+    # per-pixel Python loop), not a busy machine.
+    assert elapsed < 30.0, f"{name}: 32 views at 64x64 took {elapsed:.1f} s"
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -51,9 +51,16 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.output)
     if args.minutes is not None and args.minutes <= 0:
         raise NeuralsurfError(f"--minutes must be positive, got {args.minutes}")
+    if args.iterations is not None and args.iterations <= 0:
+        raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
     if args.resume:
+        if args.set or args.device:
+            raise NeuralsurfError(
+                "--resume continues a run with its own settings: --set and --device cannot be "
+                "combined with it (only --iterations and --minutes can)"
+            )
         trainer = Trainer(preset(args.preset), DataSpec(args.data or ""), run_dir, resume=True)
-        if args.iterations:
+        if args.iterations is not None:
             trainer.cfg.schedule.iterations = args.iterations
     else:
         if not args.data:
@@ -61,8 +68,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = apply_overrides(preset(args.preset), args.set)
         cfg.downscale = args.downscale
         if args.iterations is not None:
-            if args.iterations <= 0:
-                raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
             cfg.schedule.iterations = args.iterations
         if args.device:
             cfg.device = args.device

@@ -17,10 +17,12 @@ from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import PointCloud
 
 # Point-triangle pairs evaluated at once: keeps the ~40 temporaries of the distance kernel in
-# cache (measured fastest); candidate lists are gathered in batches of BALL pairs.
+# cache (measured fastest); candidates are gathered in batches of BALL pairs. FIRST_K nearest
+# patches of PATCH triangles give each point its first upper bound.
 PAIRS = 1 << 16
 BALL = 1 << 22
-FIRST_K = 8
+FIRST_K = 2
+PATCH = 16
 
 
 def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -101,48 +103,99 @@ def triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(p) - q, axis=1)
 
 
-def _pair_distance(
-    points: np.ndarray, corners: tuple[np.ndarray, ...], pi: np.ndarray, ti: np.ndarray
-) -> np.ndarray:
-    """Distances (M,) between points[:, pi] and triangles ti; points and corners (3, N)."""
+@dataclass
+class _Triangles:
+    """Triangles in structure-of-arrays form, (3, T) or (T,), for the distance kernels."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    centroid: np.ndarray
+    radius: np.ndarray
+    """Distance from the centroid to the farthest corner."""
+    normal: np.ndarray
+    """Unit normal, zero for a degenerate triangle."""
+    offset: np.ndarray
+    """normal . a"""
+
+    @classmethod
+    def of(cls, tri: np.ndarray) -> _Triangles:
+        centroid = tri.mean(1)
+        radius = np.linalg.norm(tri - centroid[:, None], axis=2).max(1)
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
+        soa = [np.ascontiguousarray(x.T) for x in (tri[:, 0], tri[:, 1], tri[:, 2], centroid, n)]
+        return cls(soa[0], soa[1], soa[2], soa[3], radius, soa[4], (n * tri[:, 0]).sum(1))
+
+
+def _pair_distance(points: np.ndarray, tris: _Triangles, pi: np.ndarray, ti: np.ndarray):
+    """Exact distances (M,) between points[:, pi] (points: (3, P)) and triangles ti."""
     out = np.empty(len(pi))
     with np.errstate(divide="ignore", invalid="ignore"):
         for s in range(0, len(pi), PAIRS):
             i, t = pi[s : s + PAIRS], ti[s : s + PAIRS]
             p = points[:, i]
-            q = _closest_soa(p, *(x[:, t] for x in corners))
+            q = _closest_soa(p, tris.a[:, t], tris.b[:, t], tris.c[:, t])
             out[s : s + len(i)] = np.sqrt(_dot(p - q, p - q))
     return out
+
+
+def _lower_bound(points: np.ndarray, tris: _Triangles, pi: np.ndarray, ti: np.ndarray):
+    """Cheap lower bounds (M,) on the pair distances: the larger of the distance to the
+    triangle's plane and the distance to its bounding sphere (centroid, radius)."""
+    p = points[:, pi]
+    plane = np.abs(_dot(tris.normal[:, ti], p) - tris.offset[ti])
+    e = p - tris.centroid[:, ti]
+    return np.maximum(plane, np.sqrt(_dot(e, e)) - tris.radius[ti])
+
+
+def _morton(x: np.ndarray) -> np.ndarray:
+    """Morton (Z-order) codes (N,) uint64 of points (N, 3), 21 bits per axis."""
+    lo, hi = x.min(0), x.max(0)
+    q = ((x - lo) / np.maximum(hi - lo, 1e-300) * (2**21 - 1)).astype(np.uint64)
+    code = np.zeros(len(x), dtype=np.uint64)
+    for axis in range(3):
+        v = q[:, axis]
+        for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF),
+                            (8, 0x100F00F00F00F00F), (4, 0x10C30C30C30C30C3),
+                            (2, 0x1249249249249249)):
+            v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+        code |= v << np.uint64(axis)
+    return code
 
 
 def _search_group(
     points: np.ndarray,
     best: np.ndarray,
-    corners: tuple[np.ndarray, ...],
-    radius: float,
+    tris: _Triangles,
+    members: np.ndarray,
+    centre: np.ndarray,
+    reach_pad: float,
     upper_bound: float,
+    slack: float,
 ) -> None:
-    """Lower ``best`` (P,) to the distance to the nearest triangle of the group, exactly.
+    """Lower ``best`` (P,) to the exact distance to the triangles of a group of patches.
 
-    points: (3, P); corners: three (3, T) arrays. A triangle lies within ``radius`` of its
-    centroid, so it can be nearer than ``best`` only if its centroid is within best + radius:
-    the k nearest centroids give a first ``best``, then a ball query of that radius gives
-    every remaining candidate.
+    points: (3, P); members: (N, PATCH) triangle indices of each patch; centre: (N, 3); every
+    triangle of a patch lies within ``reach_pad`` of its centre, so a patch can hold a triangle
+    nearer than ``best`` only if its centre is within best + reach_pad. The nearest patches
+    give a first ``best``; a ball query of that radius then gives every candidate patch, whose
+    triangles are measured exactly unless a cheap lower bound already rules them out.
     """
-    centroids = (corners[0] + corners[1] + corners[2]).T / 3
-    tree = cKDTree(centroids)
-    n = len(centroids)
-    k = min(FIRST_K, n)
+    tree = cKDTree(centre)
+    k = min(FIRST_K, len(centre))
     pts = points.T
-    dc, it = tree.query(pts, k=k, workers=-1)
-    dc, it = dc.reshape(len(pts), k), it.reshape(len(pts), k)
-    pi = np.repeat(np.arange(len(pts)), k)
-    d = _pair_distance(points, corners, pi, it.reshape(-1)).reshape(-1, k)
-    np.minimum(best, d.min(1), out=best)
-    if k == n:
+    dc, ip = tree.query(pts, k=k, workers=-1)
+    dc, ip = dc.reshape(len(pts), k), ip.reshape(len(pts), k)
+    width = k * PATCH
+    d = _pair_distance(
+        points, tris, np.repeat(np.arange(len(pts)), width), members[ip].reshape(-1)
+    )
+    np.minimum(best, d.reshape(-1, width).min(1), out=best)
+    if k == len(centre):
         return
-    reach = np.minimum(best, upper_bound) + radius
-    reach = reach * (1 + 1e-9) + 1e-12
+    reach = np.minimum(best, upper_bound) + reach_pad + slack
     todo = np.flatnonzero(dc[:, -1] <= reach)
     if todo.size == 0:
         return
@@ -152,15 +205,23 @@ def _search_group(
     start = 0
     while start < todo.size:
         base = ends[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(ends, base + BALL, side="right")))
+        stop = max(start + 1, int(np.searchsorted(ends, base + BALL // PATCH, side="right")))
         ids = todo[start:stop]
         lists = tree.query_ball_point(pts[ids], reach[ids], return_sorted=False, workers=-1)
-        total = int(ends[stop - 1] - base)
-        ti = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=total)
-        pi = np.repeat(ids, counts[start:stop])
-        d = _pair_distance(points, corners, pi, ti)
-        seg = np.minimum.reduceat(d, np.r_[0, np.cumsum(counts[start:stop])[:-1]])
-        best[ids] = np.minimum(best[ids], seg)
+        patches = np.fromiter(
+            itertools.chain.from_iterable(lists), dtype=np.int64, count=int(ends[stop - 1] - base)
+        )
+        ti = members[patches].reshape(-1)
+        pi = np.repeat(ids, counts[start:stop] * PATCH)
+        for s in range(0, len(pi), BALL):
+            i, t = pi[s : s + BALL], ti[s : s + BALL]
+            near = _lower_bound(points, tris, i, t) <= np.minimum(best[i], upper_bound) + slack
+            i, t = i[near], t[near]
+            if len(i) == 0:
+                continue
+            d = _pair_distance(points, tris, i, t)
+            first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+            np.minimum.at(best, i[first], np.minimum.reduceat(d, first))
         start = stop
 
 
@@ -169,26 +230,37 @@ def point_to_mesh_distance(
 ) -> np.ndarray:
     """Exact Euclidean distance (P,) from points (P, 3) to the triangles of ``mesh``.
 
-    Triangles are grouped by their centroid-to-vertex radius (radii within a factor 4 in a
-    group) so a few large triangles do not widen every point's search; each group is searched
-    with a k-d tree over its centroids (see ``_search_group``). Cost: about the number of
-    triangles within (distance + triangle radius) of each point, so near-surface points are
-    cheap and points far from a finely tessellated surface cost more. With ``upper_bound``,
-    distances up to it are exact and larger ones are only guaranteed to exceed it.
+    Triangles are sorted along a Morton curve and cut into patches of PATCH consecutive
+    triangles; a k-d tree over patch centres finds, for each point, every patch that could
+    hold a nearer triangle than the best found so far (see ``_search_group``), and those
+    triangles are measured exactly (Ericson's closest point) unless their plane or bounding
+    sphere is already farther. Patches are grouped by size (within a factor 4) so a few large
+    triangles do not widen every search. Cost grows with the area of surface within about a
+    patch size of the nearest distance: near-surface points are cheap, points far from a
+    finely tessellated surface cost more. With ``upper_bound``, distances up to it are exact
+    and larger ones are only guaranteed to exceed it (much cheaper for far points).
     """
     points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3).T)
     if len(mesh.faces) == 0:
         raise NeuralsurfError("cannot measure distances to a mesh with no faces")
     tri = mesh.vertices[mesh.faces]
-    radius = np.linalg.norm(tri - tri.mean(1, keepdims=True), axis=2).max(1)
-    floor = max(float(radius.max()) * 1e-6, 1e-300)
-    group = np.floor(np.log(np.maximum(radius, floor)) / np.log(4.0)).astype(np.int64)
+    tri = tri[np.argsort(_morton(tri.mean(1)), kind="stable")]
+    tris = _Triangles.of(tri)
+    n = len(tri)
+    members = np.minimum(np.arange(-(-n // PATCH) * PATCH), n - 1).reshape(-1, PATCH)
+    cen = tris.centroid.T[members]
+    centre = 0.5 * (cen.min(1) + cen.max(1))
+    pad = (np.linalg.norm(cen - centre[:, None], axis=2) + tris.radius[members]).max(1)
+    scale = float(np.abs(tri).max()) + float(np.abs(points).max(initial=0.0))
+    slack = 1e-9 * scale
+    group = np.floor(np.log(np.maximum(pad, pad.max() * 1e-6 + 1e-300)) / np.log(4.0))
     best = np.full(points.shape[1], np.inf)
     ub = math.inf if upper_bound is None else float(upper_bound)
     for g in np.unique(group):
         sel = group == g
-        corners = tuple(np.ascontiguousarray(tri[sel, j].T) for j in range(3))
-        _search_group(points, best, corners, float(radius[sel].max()), ub)
+        _search_group(
+            points, best, tris, members[sel], centre[sel], float(pad[sel].max()), ub, slack
+        )
     return best
 
 

@@ -70,7 +70,9 @@ def neus_alpha_from_ends(sdf_ends: torch.Tensor, inv_s: float) -> torch.Tensor:
 
 def weights_from_alpha(alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Weights and transmittance. alpha: (R, S) -> w (R, S), T (R, S+1) with T[:, 0] = 1."""
-    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-7], -1), -1)
+    # No epsilon inside the product (official NeuS adds 1e-7): it makes transmittance grow
+    # above 1 along transparent rays, and PyTorch's cumprod backward handles zeros exactly.
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha], -1), -1)
     return alpha * trans[:, :-1], trans
 
 

@@ -1,0 +1,289 @@
+"""Configuration (presets, JSON round trip, --set overrides) and the training loop end to end:
+loss goes down, checkpoint/resume is exact, the time budget, run-folder safety, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from neuralsurf.cli import main
+from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.field.color import ColorConfig
+from neuralsurf.render.renderer import SamplingConfig
+from neuralsurf.train.checkpoint import load_checkpoint
+from neuralsurf.train.config import (
+    TrainConfig,
+    apply_overrides,
+    from_dict,
+    save_json,
+    to_dict,
+)
+from neuralsurf.train.presets import PRESETS, preset
+from neuralsurf.train.trainer import DataSpec, Trainer
+
+SCENE = "synthetic:sphere?views=8&size=24"
+
+# -- configuration -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_every_preset_builds_and_round_trips(name):
+    cfg = preset(name)
+    assert isinstance(cfg, TrainConfig) and cfg.preset == name
+    assert from_dict(TrainConfig, to_dict(cfg)) == cfg
+    assert from_dict(TrainConfig, json.loads(save_json(cfg))) == cfg  # tuples survive JSON
+
+
+def test_presets_are_fresh_objects():
+    a = preset("neuralangelo-fast")
+    a.schedule.iterations = 7
+    assert preset("neuralangelo-fast").schedule.iterations != 7
+
+
+def test_unknown_preset():
+    with pytest.raises(NeuralsurfError, match="unknown preset 'nope'"):
+        preset("nope")
+
+
+def test_ablation_presets_differ_where_the_paper_says():
+    s = {name: preset(name).schedule for name in ("ag", "ag-p", "ng", "ng-p", "neus")}
+    assert (s["ag"].gradient, s["ag"].progressive) == ("analytical", False)
+    assert (s["ag-p"].gradient, s["ag-p"].progressive) == ("analytical", True)
+    assert (s["ng"].gradient, s["ng"].progressive, s["ng"].eps_mode) == ("tetra4", False, "fixed")
+    assert (s["ng-p"].gradient, s["ng-p"].progressive, s["ng-p"].eps_mode) == (
+        "tetra4",
+        True,
+        "level",
+    )
+    neus = preset("neus").model.sdf
+    assert (neus.encoding, neus.layers, neus.skips) == ("fourier", 8, (4,))
+
+
+def test_apply_overrides_nested_names_and_json_values():
+    base = preset("neuralangelo-fast")
+    cfg = apply_overrides(
+        base,
+        [
+            "model.sdf.grid.levels=6",
+            "model.sdf.grid.backend=torch",  # not JSON: taken as a string
+            "model.sdf.skips=[2, 3]",
+            "model.background.enabled=false",
+            "schedule.lr=1",  # an int where a float is expected
+            "schedule.decay_at=[0.5]",
+            'schedule.gradient="central6"',
+            "device=cpu",
+            "model.background.enabled=null",
+        ],
+    )
+    assert cfg.model.sdf.grid.levels == 6 and cfg.model.sdf.grid.backend == "torch"
+    assert cfg.model.sdf.skips == (2, 3)
+    assert cfg.model.background.enabled is None  # the last override wins
+    assert cfg.schedule.lr == 1.0 and isinstance(cfg.schedule.lr, float)
+    assert cfg.schedule.decay_at == (0.5,)
+    assert cfg.schedule.gradient == "central6" and cfg.device == "cpu"
+    # Everything else is the preset's, and the preset object itself is untouched.
+    assert cfg.model.sdf.grid.max_res == base.model.sdf.grid.max_res
+    assert base.model.sdf.grid.levels == 12 and base.schedule.lr == 1e-2
+    # A whole sub-config as a JSON object.
+    cfg = apply_overrides(base, ['sampling={"coarse": 8, "importance_rounds": 0, "importance": 4}'])
+    assert cfg.sampling == SamplingConfig(8, 0, 4)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("nope=1", "unknown setting 'nope'"),
+        ("model.sdf.nope=1", "unknown setting 'model.sdf.nope'"),
+        ("model.nope.levels=1", "unknown setting 'model.nope.levels'"),
+        ("model.sdf.grid.levels.x=1", "unknown setting"),
+        ('sampling={"coarse": 8, "typo": 1}', "unknown setting 'sampling.typo'"),
+        ("schedule.iterations", "name=value"),
+    ],
+)
+def test_apply_overrides_rejects_unknown_names(override, message):
+    with pytest.raises(NeuralsurfError, match=message):
+        apply_overrides(preset("neuralangelo-fast"), [override])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("model.sdf.grid.levels=1.5", "must be an integer"),
+        ("model.sdf.grid.levels=true", "must be an integer"),
+        ("model.sdf.grid.levels=many", "must be an integer"),
+        ("schedule.lr=fast", "must be a number"),
+        ("schedule.lr=true", "must be a number"),
+        ("schedule.progressive=1", "must be true or false"),
+        ("schedule.gradient=sobel", "must be one of"),
+        ("device=tpu", "must be one of"),
+        ("schedule.decay_at=0.5", "must be a list"),
+        ('schedule.decay_at=["a"]', "must be a number"),
+        ("model.sdf.grid=3", "must be an object"),
+        ("preset=3", "must be a string"),
+        ("model.background.enabled=maybe", "true or false"),
+    ],
+)
+def test_apply_overrides_rejects_wrong_types(override, message):
+    with pytest.raises(NeuralsurfError, match=message):
+        apply_overrides(preset("neuralangelo-fast"), [override])
+
+
+# -- training ------------------------------------------------------------------------------
+
+
+def tiny_config(iterations: int = 30, **schedule) -> TrainConfig:
+    """neuralangelo-fast shrunk to a few milliseconds per step."""
+    cfg = preset("neuralangelo-fast")
+    cfg.model.sdf.grid = HashGridConfig(
+        levels=4, features=2, log2_table=12, min_res=8, max_res=32, backend="torch"
+    )
+    cfg.model.sdf.hidden, cfg.model.sdf.feature_dim = 32, 16
+    cfg.model.color = ColorConfig(hidden=32, layers=1, sh_degree=2)
+    cfg.sampling = SamplingConfig(coarse=16, importance_rounds=1, importance=8)
+    cfg.rays_per_step = 128
+    cfg.schedule = dataclasses.replace(
+        cfg.schedule,
+        iterations=iterations,
+        warmup=5,
+        level_steps=10,
+        init_active_levels=2,
+        curvature_warmup=10,
+        **schedule,
+    )
+    cfg.device = "cpu"
+    cfg.log_every, cfg.val_every, cfg.checkpoint_every = 1, 0, 0
+    cfg.mesh_resolution = 32
+    return cfg
+
+
+def read_log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_a_short_fit_lowers_the_loss(tmp_path):
+    run = tmp_path / "run"
+    summary = Trainer(tiny_config(30), DataSpec(SCENE), run).fit(progress=False)
+    assert summary["reason"] == "completed" and summary["step"] == 30
+    assert not summary["interrupted"]
+    rows = read_log(run)
+    assert [r["step"] for r in rows] == list(range(1, 31))
+    loss = [r["loss"] for r in rows]
+    first, last = sum(loss[:5]) / 5, sum(loss[-5:]) / 5
+    assert last < 0.8 * first, f"loss {first:.4f} -> {last:.4f}"
+    assert all(r["active_levels"] == min(4, 2 + (r["step"] - 1) // 10) for r in rows)
+    for name in ("config.json", "checkpoint.pt", "log.jsonl", "data.json"):
+        assert (run / name).is_file()
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 30
+
+
+def test_resume_reproduces_the_next_step_exactly(tmp_path):
+    """A: N+1 steps in one go. B: N steps, checkpoint, a new Trainer resumes for one more."""
+    n = 3
+    # Schedules that do not depend on the number of iterations (no lr decay, no annealing),
+    # so changing iterations from N to N+1 on resume changes nothing else.
+    cfg = tiny_config(n + 1, decay_at=(), anneal_end=0.0)
+    a = Trainer(cfg, DataSpec(SCENE), tmp_path / "a")
+    a.fit(progress=False)
+    b_cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, iterations=n))
+    Trainer(b_cfg, DataSpec(SCENE), tmp_path / "b").fit(progress=False)
+    b = Trainer(preset("neuralangelo-fast"), DataSpec("ignored"), tmp_path / "b", resume=True)
+    assert b.step == n and b.cfg.model.sdf.grid.levels == 4  # config and data from the checkpoint
+    assert b.data.path == SCENE
+    b.cfg.schedule.iterations = n + 1
+    b.fit(progress=False)
+    log_a, log_b = read_log(tmp_path / "a"), read_log(tmp_path / "b")
+    assert [r["step"] for r in log_b] == [1, 2, 3, 4]
+    for ra, rb in zip(log_a, log_b, strict=True):
+        assert rb["loss"] == pytest.approx(ra["loss"], abs=1e-6, rel=0)
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    for k in sa:
+        torch.testing.assert_close(sb[k], sa[k], rtol=0, atol=1e-6, msg=k)
+
+
+def test_time_budget_stops_cleanly(tmp_path):
+    run = tmp_path / "run"
+    summary = Trainer(tiny_config(30), DataSpec(SCENE), run).fit(minutes=1e-5, progress=False)
+    assert summary["reason"] == "time budget of 1e-05 min reached"
+    assert 1 <= summary["step"] < 30 and not summary["interrupted"]
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == summary["step"]
+
+
+def test_existing_run_needs_resume(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny_config(1), DataSpec(SCENE), run).fit(progress=False)
+    with pytest.raises(NeuralsurfError, match="already holds a run"):
+        Trainer(tiny_config(1), DataSpec(SCENE), run)
+    with pytest.raises(NeuralsurfError, match="no checkpoint"):
+        Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "empty", resume=True)
+
+
+TINY_SET = [
+    "model.sdf.grid.levels=4",
+    "model.sdf.grid.log2_table=12",
+    "model.sdf.grid.min_res=8",
+    "model.sdf.grid.max_res=32",
+    "model.sdf.grid.backend=torch",
+    "model.sdf.hidden=32",
+    "model.sdf.feature_dim=16",
+    "model.color.hidden=32",
+    "model.color.layers=1",
+    "sampling.coarse=16",
+    "sampling.importance_rounds=1",
+    "sampling.importance=8",
+    "rays_per_step=64",
+    "schedule.warmup=2",
+    "schedule.init_active_levels=2",
+    "log_every=1",
+    "val_every=5",
+    "mesh_resolution=32",
+    "device=cpu",
+]
+
+
+def test_cli_fit_end_to_end(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["fit", SCENE, "-o", str(run), "--iterations", "5", "--quiet"]
+    for item in TINY_SET:
+        args += ["--set", item]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "completed at step 5" in out and "mesh.ply" in out
+    for name in ("config.json", "checkpoint.pt", "log.jsonl", "mesh.ply", "val/0000005.png"):
+        assert (run / name).is_file(), name
+    cfg = from_dict(TrainConfig, json.loads((run / "config.json").read_text()))
+    assert cfg.schedule.iterations == 5 and cfg.model.sdf.grid.levels == 4
+    rows = read_log(run)
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4, 5]
+    assert any("val_psnr" in r for r in rows)
+    assert (run / "mesh.ply").read_bytes().startswith(b"ply")
+
+    # The same command again would overwrite the run: refused, one line, exit code 2.
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("neuralsurf: ") and "--resume" in err and err.count("\n") == 1
+
+    # --resume continues from the checkpoint with more iterations.
+    assert (
+        main(["fit", "-o", str(run), "--resume", "--iterations", "7", "--quiet", "--no-mesh"]) == 0
+    )
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 7
+    assert [r["step"] for r in read_log(run) if "loss" in r][-2:] == [6, 7]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--minutes", "0"], "--minutes must be positive"),
+        (["--iterations", "0"], "--iterations must be positive"),
+        (["--set", "schedule.nope=1"], "unknown setting 'schedule.nope'"),
+    ],
+)
+def test_cli_fit_bad_arguments(tmp_path, capsys, extra, message):
+    assert main(["fit", SCENE, "-o", str(tmp_path / "run"), "--quiet", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
