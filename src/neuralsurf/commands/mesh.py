@@ -48,6 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--keep-largest", action="store_true", help="keep only the largest connected component"
     )
     p.add_argument("-o", "--output", help="output file (.ply, .obj, .glb); default RUN/mesh.ply")
+    p.add_argument("--checkpoint", help="use this checkpoint file instead of RUN/checkpoint.pt "
+                   "(e.g. RUN/snapshots/min10.pt)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(run=run)
 
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path(args.run) / "mesh.ply"
     if out.suffix.lower() not in MESH_SUFFIXES:
         raise NeuralsurfError(f"output '{out}' must end in {', '.join(MESH_SUFFIXES)}")
-    r = open_run(args.run, args.device)
+    r = open_run(args.run, args.device, args.checkpoint)
     resolution = args.resolution or r.cfg.mesh_resolution
     t0 = time.perf_counter()
     mesh = run_mesh(r, resolution, args.block, args.colors, args.keep_largest)

@@ -51,7 +51,15 @@ def render_view(
         d = rays_d[start : start + chunk].to(device)
         with torch.set_grad_enabled(needs_grad):
             out = render_rays(
-                model, o, d, state, sampling, background_color, perturb=False, laplacian=False
+                model,
+                o,
+                d,
+                state,
+                sampling,
+                background_color,
+                perturb=False,
+                laplacian=False,
+                occupancy=occupancy,
             )
         outs["rgb"].append(out.rgb.detach().cpu())
         outs["normal"].append(out.normal.detach().cpu())

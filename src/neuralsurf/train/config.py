@@ -42,6 +42,9 @@ class TrainConfig:
     """Extra downscale of validation renders (they are for looking, not for metrics)."""
     checkpoint_every: int = 500
     """Steps between checkpoints (also written on Ctrl-C/SIGTERM and at the end)."""
+    snapshot_minutes: tuple[float, ...] = ()
+    """Also keep a copy of the checkpoint when the training time passes each of these
+    (``RUN/snapshots/min{M}.pt``), e.g. for quality-versus-time curves."""
     render_chunk: int = 1024
     """Rays per chunk when rendering whole images."""
     mesh_resolution: int = 512

@@ -64,11 +64,12 @@ class Run:
         return color
 
 
-def open_run(path: Path | str, device: str = "auto") -> Run:
+def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | None = None) -> Run:
+    """Open a run folder (its ``checkpoint.pt``, or another checkpoint file of it)."""
     path = Path(path)
     if not path.is_dir():
         raise NeuralsurfError(f"{where(path)} is not a run folder (it does not exist)")
-    state = load_checkpoint(path / CHECKPOINT)
+    state = load_checkpoint(Path(checkpoint) if checkpoint else path / CHECKPOINT)
     cfg = from_dict(TrainConfig, state["config"])
     dev = torch.device(
         "cuda"

@@ -259,6 +259,7 @@ class Trainer:
             image_index=appearance,
             perturb=True,
             laplacian=values.curvature_weight > 0,
+            occupancy=self.occupancy,
         )
         l_rgb = losses.rgb_l1(out.rgb, target)
         l_eik = losses.eikonal(out.gradient, out.valid)
@@ -315,6 +316,7 @@ class Trainer:
             self.bg_color,
             None if scene.distortion is None else scene.distortion[0],
             chunk=self.cfg.render_chunk,
+            occupancy=self.occupancy,
         )
         self.model.train()
         gt = scene.image(0)
@@ -405,6 +407,10 @@ class Trainer:
                     log_file.flush()
                 if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                     self.save()
+                for m in cfg.snapshot_minutes:
+                    path = self.run_dir / "snapshots" / f"min{m:g}.pt"
+                    if self.elapsed >= m * 60 and not path.exists():
+                        save_checkpoint(path, self.state_dict())
                 bar.update(1)
             finished = True
         finally:
