@@ -340,3 +340,23 @@ def test_render_view_shapes_and_background():
     assert r.opacity[2, 3] > 0.99 and abs(r.depth[2, 3].item() - 2.5) < 0.05
     assert r.opacity[0, 0] == 0
     torch.testing.assert_close(r.rgb[0, 0], torch.ones(3))
+
+
+def test_rays_that_cross_no_occupied_cell_show_the_background():
+    """A chunk in which no ray crosses an occupied cell (e.g. a corner of a validation view)
+    renders exactly the background and samples nothing."""
+    from neuralsurf.field.model import ModelConfig, NeuralSurface
+    from neuralsurf.render.occupancy import OccupancyGrid
+    from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+
+    model = NeuralSurface(ModelConfig(), n_images=4, background=False)
+    grid = OccupancyGrid(16)
+    grid.occupied[:] = False
+    o = torch.tensor([[0.0, 0.0, -3.0]]).repeat(5, 1)
+    d = torch.tensor([[0.0, 0.0, 1.0]]).repeat(5, 1)
+    bg = torch.tensor([1.0, 0.5, 0.0])
+    out = render_rays(model, o, d, FieldState(None, 1e-2, 1.0, "tetra4"),
+                      SamplingConfig(8, 1, 4), bg, occupancy=grid)
+    assert out.ray_index.numel() == 0
+    torch.testing.assert_close(out.rgb, bg.expand(5, 3))
+    assert torch.all(out.opacity == 0)

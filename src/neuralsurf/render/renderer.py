@@ -83,13 +83,14 @@ def _sample_depths(
         return z
     with torch.no_grad():
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
-        sdf = model.sdf.sdf(pts.reshape(-1, 3), state.level_mask).reshape(n_rays, -1)
+        sdf = model.sdf.sdf(pts.reshape(-1, 3), state.level_mask).reshape(n_rays, cfg.coarse)
         for i in range(cfg.importance_rounds):
             alpha = upsample_alpha(z, sdf, 64.0 * 2**i)
             w, _ = weights_from_alpha(alpha)
             new_z = sample_pdf(z, w, cfg.importance, deterministic=True)
             new_pts = rays_o[:, None] + rays_d[:, None] * new_z[..., None]
-            new_sdf = model.sdf.sdf(new_pts.reshape(-1, 3), state.level_mask).reshape(n_rays, -1)
+            new_sdf = model.sdf.sdf(new_pts.reshape(-1, 3), state.level_mask)
+            new_sdf = new_sdf.reshape(n_rays, cfg.importance)
             z, order = torch.sort(torch.cat([z, new_z], -1), -1)
             sdf = torch.cat([sdf, new_sdf], -1).gather(1, order)
     return z

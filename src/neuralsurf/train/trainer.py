@@ -401,12 +401,12 @@ class Trainer:
                         it_s=f"{metrics['it_per_s']:.2f}",
                     )
                     last = metrics
+                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                    self.save()
                 if cfg.val_every and self.step % cfg.val_every == 0:
                     val = self.validate(writer)
                     log_file.write(json.dumps({"step": self.step, **val}) + "\n")
                     log_file.flush()
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                    self.save()
                 for m in cfg.snapshot_minutes:
                     path = self.run_dir / "snapshots" / f"min{m:g}.pt"
                     if self.elapsed >= m * 60 and not path.exists():
