@@ -355,8 +355,15 @@ def test_rays_that_cross_no_occupied_cell_show_the_background():
     o = torch.tensor([[0.0, 0.0, -3.0]]).repeat(5, 1)
     d = torch.tensor([[0.0, 0.0, 1.0]]).repeat(5, 1)
     bg = torch.tensor([1.0, 0.5, 0.0])
-    out = render_rays(model, o, d, FieldState(None, 1e-2, 1.0, "tetra4"),
-                      SamplingConfig(8, 1, 4), bg, occupancy=grid)
+    out = render_rays(
+        model,
+        o,
+        d,
+        FieldState(None, 1e-2, 1.0, "tetra4"),
+        SamplingConfig(8, 1, 4),
+        bg,
+        occupancy=grid,
+    )
     assert out.ray_index.numel() == 0
     torch.testing.assert_close(out.rgb, bg.expand(5, 3))
     assert torch.all(out.opacity == 0)

@@ -9,6 +9,7 @@ from neuralsurf.commands.info import add_scene_options
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh import save_mesh
+from neuralsurf.report import write_report
 from neuralsurf.train.config import apply_overrides
 from neuralsurf.train.presets import PRESETS, preset
 from neuralsurf.train.run import open_run
@@ -106,4 +107,5 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"wrote {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces"
         )
+    print(f"report: {write_report(run_dir)}")
     return 0

@@ -48,8 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--keep-largest", action="store_true", help="keep only the largest connected component"
     )
     p.add_argument("-o", "--output", help="output file (.ply, .obj, .glb); default RUN/mesh.ply")
-    p.add_argument("--checkpoint", help="use this checkpoint file instead of RUN/checkpoint.pt "
-                   "(e.g. RUN/snapshots/min10.pt)")
+    p.add_argument(
+        "--checkpoint",
+        help="use this checkpoint file instead of RUN/checkpoint.pt (e.g. RUN/snapshots/min10.pt)",
+    )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(run=run)
 

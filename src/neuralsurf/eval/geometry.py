@@ -18,11 +18,13 @@ from neuralsurf.mesh.io import PointCloud
 
 # Point-triangle pairs evaluated at once: keeps the ~40 temporaries of the distance kernel in
 # cache (measured fastest); candidates are gathered in batches of BALL pairs. FIRST_K nearest
-# patches of PATCH triangles give each point its first upper bound.
+# patches of PATCH triangles give each point its first upper bound; patches are searched in
+# groups whose sizes differ by at most GROUP_RATIO.
 PAIRS = 1 << 16
 BALL = 1 << 22
 FIRST_K = 2
 PATCH = 16
+GROUP_RATIO = 2.0
 
 
 def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -61,7 +63,10 @@ def _closest_soa(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> 
         w = np.where(inside, rw, w)
         face &= ~inside
     q = a + v * ab + w * ac
-    bad = face & ~(denom > 0)
+    # Ericson's tests assume a proper triangle (with a == b every point passes the edge-AB
+    # test); triangles of (numerically) zero area are measured as their edges instead.
+    aa, cc, ac_ab = _dot(ab, ab), _dot(ac, ac), _dot(ab, ac)
+    bad = ~(aa * cc - ac_ab * ac_ab > 1e-20 * aa * cc) | (face & ~(denom > 0))
     if np.any(bad):
         q[:, bad] = _closest_on_edges(p[:, bad], a[:, bad], b[:, bad], c[:, bad])
     return q
@@ -89,8 +94,8 @@ def closest_point_on_triangle(
     """Closest points (M, 3) on triangles (a, b, c) to points p, all (M, 3) float64.
 
     Ericson, Real-Time Collision Detection, 5.1.5: classify p against the Voronoi regions of
-    the vertices, then the edges, then the face. Degenerate (zero-area) triangles that reach
-    the face region are measured as their three edges.
+    the vertices, then the edges, then the face. Degenerate triangles (zero area up to
+    rounding) are measured as their three edges.
     """
     soa = [np.ascontiguousarray(np.asarray(x, dtype=np.float64).T) for x in (p, a, b, c)]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -157,12 +162,34 @@ def _morton(x: np.ndarray) -> np.ndarray:
     code = np.zeros(len(x), dtype=np.uint64)
     for axis in range(3):
         v = q[:, axis]
-        for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF),
-                            (8, 0x100F00F00F00F00F), (4, 0x10C30C30C30C30C3),
-                            (2, 0x1249249249249249)):
+        for shift, mask in (
+            (32, 0x1F00000000FFFF),
+            (16, 0x1F0000FF0000FF),
+            (8, 0x100F00F00F00F00F),
+            (4, 0x10C30C30C30C30C3),
+            (2, 0x1249249249249249),
+        ):
             v = (v | (v << np.uint64(shift))) & np.uint64(mask)
         code |= v << np.uint64(axis)
     return code
+
+
+def _nearest_patches(
+    points: np.ndarray,
+    tris: _Triangles,
+    members: np.ndarray,
+    centre: np.ndarray,
+    best: np.ndarray,
+    tree: cKDTree | None = None,
+) -> np.ndarray:
+    """best (P,) lowered to the distance to the triangles of each point's FIRST_K nearest
+    patches (by centre); points: (3, P)."""
+    tree = cKDTree(centre) if tree is None else tree
+    k = min(FIRST_K, len(centre))
+    ip = tree.query(points.T, k=k, workers=-1)[1].reshape(-1, k)
+    pi = np.repeat(np.arange(points.shape[1]), k * PATCH)
+    d = _pair_distance(points, tris, pi, members[ip].reshape(-1)).reshape(-1, k * PATCH)
+    return np.minimum(best, d.min(1))
 
 
 def _search_group(
@@ -171,36 +198,29 @@ def _search_group(
     tris: _Triangles,
     members: np.ndarray,
     centre: np.ndarray,
-    reach_pad: float,
+    pad: np.ndarray,
     upper_bound: float,
     slack: float,
 ) -> None:
     """Lower ``best`` (P,) to the exact distance to the triangles of a group of patches.
 
-    points: (3, P); members: (N, PATCH) triangle indices of each patch; centre: (N, 3); every
-    triangle of a patch lies within ``reach_pad`` of its centre, so a patch can hold a triangle
-    nearer than ``best`` only if its centre is within best + reach_pad. The nearest patches
-    give a first ``best``; a ball query of that radius then gives every candidate patch, whose
-    triangles are measured exactly unless a cheap lower bound already rules them out.
+    points: (3, P); members: (N, PATCH) triangle indices of each patch; centre: (N, 3); pad:
+    (N,), every triangle of a patch lies within its pad of the centre, so a patch can hold a
+    triangle nearer than ``best`` only if its centre is within best + pad. Where ``best`` is
+    large for this group, the triangles of the nearest patches first lower it (so the search
+    radius depends on this group only); a ball query then gives every candidate patch, whose
+    triangles are measured exactly unless a cheap lower bound (plane, bounding sphere) already
+    rules them out.
     """
     tree = cKDTree(centre)
-    k = min(FIRST_K, len(centre))
     pts = points.T
-    dc, ip = tree.query(pts, k=k, workers=-1)
-    dc, ip = dc.reshape(len(pts), k), ip.reshape(len(pts), k)
-    width = k * PATCH
-    d = _pair_distance(
-        points, tris, np.repeat(np.arange(len(pts)), width), members[ip].reshape(-1)
-    )
-    np.minimum(best, d.reshape(-1, width).min(1), out=best)
-    if k == len(centre):
-        return
-    reach = np.minimum(best, upper_bound) + reach_pad + slack
-    todo = np.flatnonzero(dc[:, -1] <= reach)
-    if todo.size == 0:
-        return
-    counts = tree.query_ball_point(pts[todo], reach[todo], return_length=True, workers=-1)
-    todo, counts = todo[counts > 0], counts[counts > 0]
+    far = np.flatnonzero(best > 2 * pad.max())
+    if far.size:
+        best[far] = _nearest_patches(points[:, far], tris, members, centre, best[far], tree)
+    reach = np.minimum(best, upper_bound) + pad.max() + slack
+    counts = tree.query_ball_point(pts, reach, return_length=True, workers=-1)
+    todo = np.flatnonzero(counts)
+    counts = counts[todo]
     ends = np.cumsum(counts)
     start = 0
     while start < todo.size:
@@ -208,20 +228,22 @@ def _search_group(
         stop = max(start + 1, int(np.searchsorted(ends, base + BALL // PATCH, side="right")))
         ids = todo[start:stop]
         lists = tree.query_ball_point(pts[ids], reach[ids], return_sorted=False, workers=-1)
-        patches = np.fromiter(
+        patch = np.fromiter(
             itertools.chain.from_iterable(lists), dtype=np.int64, count=int(ends[stop - 1] - base)
         )
-        ti = members[patches].reshape(-1)
-        pi = np.repeat(ids, counts[start:stop] * PATCH)
-        for s in range(0, len(pi), BALL):
-            i, t = pi[s : s + BALL], ti[s : s + BALL]
+        owner = np.repeat(ids, counts[start:stop])
+        e = pts[owner] - centre[patch]
+        keep = np.sqrt((e * e).sum(1)) <= np.minimum(best[owner], upper_bound) + pad[patch] + slack
+        patch, owner = patch[keep], owner[keep]
+        for s in range(0, len(patch), PAIRS // PATCH):
+            i = np.repeat(owner[s : s + PAIRS // PATCH], PATCH)
+            t = members[patch[s : s + PAIRS // PATCH]].reshape(-1)
             near = _lower_bound(points, tris, i, t) <= np.minimum(best[i], upper_bound) + slack
             i, t = i[near], t[near]
-            if len(i) == 0:
-                continue
-            d = _pair_distance(points, tris, i, t)
-            first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
-            np.minimum.at(best, i[first], np.minimum.reduceat(d, first))
+            if len(i):
+                d = _pair_distance(points, tris, i, t)
+                first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+                np.minimum.at(best, i[first], np.minimum.reduceat(d, first))
         start = stop
 
 
@@ -234,11 +256,11 @@ def point_to_mesh_distance(
     triangles; a k-d tree over patch centres finds, for each point, every patch that could
     hold a nearer triangle than the best found so far (see ``_search_group``), and those
     triangles are measured exactly (Ericson's closest point) unless their plane or bounding
-    sphere is already farther. Patches are grouped by size (within a factor 4) so a few large
-    triangles do not widen every search. Cost grows with the area of surface within about a
-    patch size of the nearest distance: near-surface points are cheap, points far from a
-    finely tessellated surface cost more. With ``upper_bound``, distances up to it are exact
-    and larger ones are only guaranteed to exceed it (much cheaper for far points).
+    sphere is already farther. Patches are grouped by size (within GROUP_RATIO) so a few large
+    ones do not widen every search. Cost grows with the area of surface within about a patch
+    size of the nearest distance: near-surface points are cheap, points far from a finely
+    tessellated surface cost more. With ``upper_bound``, distances up to it are exact and
+    larger ones are only guaranteed to exceed it (much cheaper for far points).
     """
     points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3).T)
     if len(mesh.faces) == 0:
@@ -251,16 +273,14 @@ def point_to_mesh_distance(
     cen = tris.centroid.T[members]
     centre = 0.5 * (cen.min(1) + cen.max(1))
     pad = (np.linalg.norm(cen - centre[:, None], axis=2) + tris.radius[members]).max(1)
-    scale = float(np.abs(tri).max()) + float(np.abs(points).max(initial=0.0))
-    slack = 1e-9 * scale
-    group = np.floor(np.log(np.maximum(pad, pad.max() * 1e-6 + 1e-300)) / np.log(4.0))
-    best = np.full(points.shape[1], np.inf)
+    slack = 1e-9 * (float(np.abs(tri).max()) + float(np.abs(points).max(initial=0.0)))
+    group = np.floor(np.log(np.maximum(pad, pad.max() * 1e-6 + 1e-300)) / np.log(GROUP_RATIO))
+    labels, sizes = np.unique(group, return_counts=True)
+    best = _nearest_patches(points, tris, members, centre, np.full(points.shape[1], np.inf))
     ub = math.inf if upper_bound is None else float(upper_bound)
-    for g in np.unique(group):
+    for g in labels[np.argsort(-sizes, kind="stable")]:
         sel = group == g
-        _search_group(
-            points, best, tris, members[sel], centre[sel], float(pad[sel].max()), ub, slack
-        )
+        _search_group(points, best, tris, members[sel], centre[sel], pad[sel], ub, slack)
     return best
 
 

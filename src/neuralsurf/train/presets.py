@@ -55,16 +55,23 @@ def neuralangelo_fast() -> TrainConfig:
     return TrainConfig(
         preset="neuralangelo-fast",
         model=ModelConfig(
-            sdf=SDFConfig(grid=HashGridConfig(12, 2, 19, 16, 512), hidden=64, layers=1,
-                          feature_dim=64),
+            sdf=SDFConfig(
+                grid=HashGridConfig(12, 2, 19, 16, 512), hidden=64, layers=1, feature_dim=64
+            ),
             color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
             background=BackgroundConfig(samples=16, hidden=64, layers=3, freqs=6),
         ),
-        sampling=SamplingConfig(coarse=32, importance_rounds=2, importance=16,
-                                occupancy_res=64),
-        schedule=ScheduleConfig(iterations=3_000, lr=1e-2, weight_decay=1e-2, warmup=100,
-                                level_steps=150, init_active_levels=4,
-                                curvature_warmup=300, anneal_end=0.1),
+        sampling=SamplingConfig(coarse=32, importance_rounds=2, importance=16, occupancy_res=64),
+        schedule=ScheduleConfig(
+            iterations=3_000,
+            lr=1e-2,
+            weight_decay=1e-2,
+            warmup=100,
+            level_steps=150,
+            init_active_levels=4,
+            curvature_warmup=300,
+            anneal_end=0.1,
+        ),
         rays_per_step=512,
         val_every=500,
         checkpoint_every=500,

@@ -1,0 +1,240 @@
+"""``neuralsurf eval MESH --gt GT``: surface accuracy, completeness, Chamfer and F-score."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.eval.geometry import GeometryMetrics, cull_points, evaluate_geometry
+from neuralsurf.eval.image import lpips_or_none, psnr, ssim
+from neuralsurf.mesh.extract import Mesh
+from neuralsurf.mesh.io import atomic_write, load_geometry, load_mesh
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval", help="compare a mesh with a ground-truth mesh or point cloud (Chamfer, F-score)"
+    )
+    p.add_argument(
+        "mesh",
+        help="predicted mesh (.ply, .obj, .glb, .off, .stl), or a run folder "
+        "(its mesh.ply; with --images, its renders of held-out views)",
+    )
+    p.add_argument("--gt", help="ground-truth mesh or point cloud (.ply, ...)")
+    p.add_argument(
+        "--images",
+        action="store_true",
+        help="render the run's views of --split and report PSNR, SSIM (and LPIPS "
+        "when the lpips package is installed), per view and mean",
+    )
+    p.add_argument(
+        "--split",
+        default="test",
+        choices=["train", "test", "all"],
+        help="views for --images (default test)",
+    )
+    p.add_argument("--max-views", type=int, default=0, help="--images: at most this many views")
+    p.add_argument(
+        "--tau",
+        type=float,
+        default=0.01,
+        help="F-score distance threshold, in the meshes' units (default 0.01)",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=200_000,
+        help="points sampled on each surface (default 200000)",
+    )
+    p.add_argument(
+        "--max-dist",
+        type=float,
+        default=None,
+        help="leave distances above this out of accuracy/completeness (DTU style)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument(
+        "--cull",
+        metavar="DATA",
+        help="only evaluate surface the cameras of this capture saw (inside its "
+        "masks when it has them); meshes must be in its world coordinates",
+    )
+    p.add_argument("--json", metavar="OUT", help="also write the metrics to this JSON file")
+    p.set_defaults(run=run)
+
+
+def scene_filter(data: str) -> Callable[[np.ndarray], np.ndarray]:
+    """keep(points (P, 3) world) -> (P,) bool: points the capture's cameras saw (see
+    :func:`cull_points`), for :func:`evaluate_geometry`."""
+    from neuralsurf import load_scene
+
+    scene = load_scene(data, split="all")
+    to_norm = torch.linalg.inv(scene.to_world.double())
+    masks = scene.masks
+
+    def keep(points: np.ndarray) -> np.ndarray:
+        p = torch.as_tensor(points, dtype=torch.float64)
+        p = p @ to_norm[:3, :3].T + to_norm[:3, 3]
+        return cull_points(
+            p.numpy(),
+            scene.K,
+            scene.c2w,
+            scene.width,
+            scene.height,
+            masks=masks,
+            distortion=scene.distortion,
+        )
+
+    return keep
+
+
+def image_metrics(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float | None]:
+    """Mean PSNR, SSIM and LPIPS (None without the ``lpips`` package) over (rendered, ground
+    truth) pairs of (H, W, 3) images in [0, 1]. The hook for ``eval --images``, to be wired to
+    a trained run's test renders."""
+    if not pairs:
+        raise NeuralsurfError("no images to evaluate")
+    lp = [lpips_or_none(a, b) for a, b in pairs]
+    return {
+        "psnr": float(np.mean([psnr(a, b) for a, b in pairs])),
+        "ssim": float(np.mean([ssim(a, b) for a, b in pairs])),
+        "lpips": None if any(v is None for v in lp) else float(np.mean(lp)),
+        "n_images": len(pairs),
+    }
+
+
+def format_table(m: GeometryMetrics) -> str:
+    far = "" if m.max_dist is None else f", distances > {m.max_dist:g} left out"
+    rows = [
+        (
+            "accuracy",
+            f"{m.accuracy:.6g}",
+            f"mean distance pred -> gt ({m.n_pred} samples"
+            + (f", {m.n_pred_excluded} beyond max-dist)" if m.max_dist is not None else ")"),
+        ),
+        (
+            "completeness",
+            f"{m.completeness:.6g}",
+            f"mean distance gt -> pred ({m.n_gt} samples"
+            + (f", {m.n_gt_excluded} beyond max-dist)" if m.max_dist is not None else ")"),
+        ),
+        ("chamfer", f"{m.chamfer:.6g}", f"(accuracy + completeness) / 2{far}"),
+        ("precision", f"{100 * m.precision:.2f} %", f"pred samples within tau = {m.tau:g}"),
+        ("recall", f"{100 * m.recall:.2f} %", f"gt samples within tau = {m.tau:g}"),
+        ("f-score", f"{100 * m.fscore:.2f} %", f"at tau = {m.tau:g}"),
+    ]
+    return "\n".join(f"{name:<14}{value:>12}   {note}" for name, value, note in rows)
+
+
+def run_images(args: argparse.Namespace) -> int:
+    """``eval RUN --images``: render held-out views and compare them with the photos."""
+    from neuralsurf.commands.render import render_camera
+    from neuralsurf.report import write_report
+    from neuralsurf.train.run import open_run
+
+    r = open_run(args.mesh)
+    scene = r.data.load(args.split, r.cfg.downscale)
+    n = len(scene) if args.max_views <= 0 else min(args.max_views, len(scene))
+    occ = r.occupancy()
+    rows, pairs = [], []
+    for i in range(n):
+        dist = None if scene.distortion is None else scene.distortion[i]
+        img = render_camera(
+            r, scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occupancy=occ
+        )
+        pred, gt = img.rgb.numpy(), scene.image(i).numpy()
+        pairs.append((pred, gt))
+        lp = lpips_or_none(pred, gt)
+        rows.append(
+            {
+                "view": scene.image_names[i],
+                "psnr": psnr(pred, gt),
+                "ssim": ssim(pred, gt),
+                "lpips": lp,
+            }
+        )
+        print(
+            f"{scene.image_names[i]:<24} PSNR {rows[-1]['psnr']:6.2f} dB   SSIM "
+            f"{rows[-1]['ssim']:.4f}" + ("" if lp is None else f"   LPIPS {lp:.4f}"),
+            flush=True,
+        )
+    mean = image_metrics(pairs)
+    print(
+        f"{'mean of ' + str(n) + ' views':<24} PSNR {mean['psnr']:6.2f} dB   SSIM "
+        f"{mean['ssim']:.4f}"
+        + ("" if mean["lpips"] is None else f"   LPIPS {mean['lpips']:.4f}")
+        + ("" if mean["lpips"] is not None else "   (LPIPS: install the lpips package)")
+    )
+    record = {
+        "split": args.split,
+        "resolution": [scene.width, scene.height],
+        **mean,
+        "per_view": rows,
+    }
+    text = (json.dumps(record, indent=2) + "\n").encode()
+    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", text)
+    if args.json:
+        atomic_write(args.json, text)
+    write_report(Path(args.mesh))
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    run_dir = Path(args.mesh) if Path(args.mesh).is_dir() else None
+    if args.images:
+        if run_dir is None:
+            raise NeuralsurfError(f"--images needs a run folder, got {where(args.mesh)}")
+        return run_images(args)
+    if not args.gt:
+        raise NeuralsurfError("eval needs --gt GT (a mesh or point cloud), or --images for a run")
+    if run_dir is not None:
+        args.mesh = str(run_dir / "mesh.ply")
+    if args.tau <= 0:
+        raise NeuralsurfError(f"--tau must be positive, got {args.tau}")
+    if args.samples < 1:
+        raise NeuralsurfError(f"--samples must be at least 1, got {args.samples}")
+    if args.max_dist is not None and args.max_dist <= 0:
+        raise NeuralsurfError(f"--max-dist must be positive, got {args.max_dist}")
+    pred = load_mesh(args.mesh)
+    gt = load_geometry(args.gt)
+    keep = scene_filter(args.cull) if args.cull else None
+    metrics = evaluate_geometry(
+        pred,
+        gt,
+        tau=args.tau,
+        samples=args.samples,
+        max_dist=args.max_dist,
+        seed=args.seed,
+        keep=keep,
+    )
+    print(
+        f"mesh {where(args.mesh)} against {where(args.gt)}"
+        + (f", culled to the views of {where(args.cull)}" if args.cull else "")
+    )
+    print(format_table(metrics))
+    if args.json:
+        record = {
+            "mesh": str(Path(args.mesh)),
+            "gt": str(Path(args.gt)),
+            "gt_kind": "mesh" if isinstance(gt, Mesh) else "points",
+            "cull": args.cull,
+            "samples": args.samples,
+            "seed": args.seed,
+            **metrics.as_dict(),
+        }
+        atomic_write(args.json, (json.dumps(record, indent=2) + "\n").encode())
+    if run_dir is not None:
+        from neuralsurf.report import write_report
+
+        atomic_write(
+            run_dir / "metrics_geometry.json",
+            (json.dumps(metrics.as_dict(), indent=2) + "\n").encode(),
+        )
+        write_report(run_dir)
+    return 0
