@@ -262,6 +262,32 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     assert any("val_psnr" in r for r in rows)
     assert (run / "mesh.ply").read_bytes().startswith(b"ply")
 
+    # The run report: curves plot, validation thumbnail and mesh statistics.
+    report = (run / "report.md").read_text()
+    assert "report_curves.png" in report and "val/0000005.png" in report
+    assert (run / "report_curves.png").stat().st_size > 1000
+    summary = json.loads((run / "report.json").read_text())
+    assert summary["steps"] == 5 and summary["mesh"]["faces"] > 0
+
+    # Held-out image metrics of the run: finite PSNR/SSIM, per view, JSON in the run folder.
+    assert main(["eval", str(run), "--images", "--max-views", "2"]) == 0
+    images = json.loads((run / "metrics_images_test.json").read_text())
+    assert len(images["per_view"]) == 1 and 0 < images["psnr"] < 100  # 8 views: 1 test view
+    assert "Metrics: images_test" in (run / "report.md").read_text()
+
+    # The mesh command, to another format and resolution, and eval of a run against a GT.
+    obj = tmp_path / "mesh.obj"
+    assert main(["mesh", str(run), "--resolution", "40", "--block", "16", "-o", str(obj)]) == 0
+    assert obj.is_file() and "wrote" in capsys.readouterr().out
+    assert main(["eval", str(run), "--gt", str(run / "mesh.ply"), "--samples", "2000"]) == 0
+    assert json.loads((run / "metrics_geometry.json").read_text())["chamfer"] < 1e-6
+
+    # Renders of held-out views and an orbit.
+    assert main(["render", str(run), "--max-views", "1", "--what", "rgb,normal"]) == 0
+    assert any((run / "render").glob("*_rgb.png")) and any((run / "render").glob("*_normal.png"))
+    assert main(["render", str(run), "--orbit", "3", "-o", str(tmp_path / "orbit")]) == 0
+    assert any((tmp_path / "orbit").glob("orbit_rgb.*"))
+
     # The same command again would overwrite the run: refused, one line, exit code 2.
     assert main(args) == 2
     err = capsys.readouterr().err

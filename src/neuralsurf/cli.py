@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        return int(args.func(args) or 0)
     except NeuralsurfError as exc:
         print(f"neuralsurf: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -66,7 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "masks when it has them); meshes must be in its world coordinates",
     )
     p.add_argument("--json", metavar="OUT", help="also write the metrics to this JSON file")
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def scene_filter(data: str) -> Callable[[np.ndarray], np.ndarray]:

@@ -45,7 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-mesh", action="store_true", help="do not write RUN/mesh.ply at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_scene_options(p)
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="describe a capture: format, views, cameras, bounding sphere")
     p.add_argument("path", help="capture folder, transforms .json, or synthetic:NAME")
     add_scene_options(p)
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def add_scene_options(p: argparse.ArgumentParser) -> None:

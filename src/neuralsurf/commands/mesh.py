@@ -53,7 +53,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="use this checkpoint file instead of RUN/checkpoint.pt (e.g. RUN/snapshots/min10.pt)",
     )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def run_mesh(

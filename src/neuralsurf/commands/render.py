@@ -44,7 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-views", type=int, default=0, help="render at most this many views")
     p.add_argument("-o", "--output", help="output folder (default RUN/render)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def to_uint8(img: torch.Tensor) -> np.ndarray:
