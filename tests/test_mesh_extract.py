@@ -150,7 +150,7 @@ def test_memory_is_bounded_by_block_not_resolution():
     for res in (65, 129):
         calls.clear()
         tracemalloc.start()
-        extract(far, res, block=16)
+        extract(far, res, block=16, lipschitz=None)  # full evaluation of every block
         peaks[res] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         assert max(calls) == 17**3
@@ -260,3 +260,22 @@ def test_load_errors_name_the_file(tmp_path):
     save_mesh(Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64)), empty)
     with pytest.raises(NeuralsurfError, match="empty.ply"):
         load_geometry(empty)
+
+
+def test_coarse_probe_skips_empty_blocks_without_changing_the_mesh():
+    """The Lipschitz probe only skips blocks that cannot contain the surface: the mesh of an
+    exact SDF is identical with and without it, and far fewer points are evaluated."""
+    calls = {"points": 0}
+
+    def counted(x):
+        calls["points"] += x.shape[0]
+        return x.norm(dim=-1) - 0.5
+
+    bounds = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    with_probe = extract_mesh(counted, bounds, 97, block=16, progress=False)
+    probed = calls["points"]
+    calls["points"] = 0
+    without = extract_mesh(counted, bounds, 97, block=16, progress=False, lipschitz=None)
+    assert probed < 0.8 * calls["points"]
+    np.testing.assert_array_equal(with_probe.vertices, without.vertices)
+    np.testing.assert_array_equal(with_probe.faces, without.faces)

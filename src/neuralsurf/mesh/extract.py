@@ -177,6 +177,7 @@ def extract_mesh(
     level: float = 0.0,
     progress: bool = True,
     device: torch.device | str = "cpu",
+    lipschitz: float | None = 2.0,
 ) -> Mesh:
     """Triangle mesh of ``{x : sdf_fn(x) = level}`` inside ``bounds``.
 
@@ -191,6 +192,11 @@ def extract_mesh(
     Memory: O((block + 1)**3) floats for one block's samples and values, plus the output mesh
     (O(surface cells), kept as vertex keys and positions until welding); never
     O(resolution**3). Blocks whose samples are all on one side of ``level`` are skipped.
+    With ``lipschitz`` L, a block is first probed on a grid 8x coarser: when every probe is
+    farther than L times the probe spacing from ``level``, no surface can pass between them
+    (an SDF changes by at most L per unit length) and the block is skipped without its full
+    evaluation. L = 2 leaves room for a trained SDF's gradient norm exceeding 1; None turns
+    the probe off.
 
     The mesh is oriented outward (towards larger values), has no duplicate vertices and no
     degenerate faces, and is identical for every ``block``. Seams are exact when ``sdf_fn`` is
@@ -210,6 +216,14 @@ def extract_mesh(
         axes = [np.arange(s, min(s + block, cells) + 1) for s in corner]
         shape = tuple(len(a) for a in axes)
         coords = [(lo[i] + a * step[i]).astype(np.float32) for i, a in enumerate(axes)]
+        if lipschitz is not None and block >= 16:
+            stride = block // 8
+            probe = [np.unique(np.r_[c[::stride], c[-1:]]) for c in coords]
+            pts = np.stack(np.meshgrid(*probe, indexing="ij"), -1).reshape(-1, 3)
+            coarse = _evaluate(sdf_fn, pts, device)
+            reach = lipschitz * stride * float(step.max()) * 3**0.5
+            if np.all(np.isfinite(coarse)) and np.abs(coarse - level).min() > reach:
+                continue
         points = np.stack(np.meshgrid(*coords, indexing="ij"), -1).reshape(-1, 3)
         vals = _evaluate(sdf_fn, points, device).reshape(shape)
         del points
