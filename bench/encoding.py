@@ -54,8 +54,13 @@ def main() -> None:
             pps = bench(fn, grid, x, args.repeats)
             ref = ref or pps
             key = name if len(args.table_log2) == 1 else f"{name}@{t}"
-            results[key] = {"points_per_s": pps, "table_log2": t, "levels": args.levels,
-                            "features": args.features, "threads": torch.get_num_threads()}
+            results[key] = {
+                "points_per_s": pps,
+                "table_log2": t,
+                "levels": args.levels,
+                "features": args.features,
+                "threads": torch.get_num_threads(),
+            }
             print(f"{name:8s} {t:6d} {args.levels:6d} {pps:12.0f} {pps / ref:8.1f}x")
     if args.json:
         with open(args.json, "w") as f:

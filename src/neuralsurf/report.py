@@ -142,7 +142,8 @@ def write_report(run_dir: Path) -> Path:
     if last:
         lines += [
             f"- trained {last['step']} steps in {last['elapsed_s'] / 60:.1f} min "
-            f"({last.get('it_per_s', 0):.2f} it/s, {last.get('rays_per_s', 0):.0f} rays/s at the end)",
+            f"({last.get('it_per_s', 0):.2f} it/s, {last.get('rays_per_s', 0):.0f} rays/s "
+            "at the end)",
             f"- final batch loss {last['loss']:.4f}, PSNR {last['psnr']:.2f} dB, "
             f"sharpness inv_s {last['inv_s']:.0f}",
         ]

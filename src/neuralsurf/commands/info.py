@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
             + " (modelled in ray generation)"
         ),
         f"masks          {'yes' if train.has_masks else 'no'}",
-        f"background     {'known colour ' + str(train.background) if train.background else 'scenery (unbounded)'}",
+        "background     "
+        + (f"known colour {train.background}" if train.background else "scenery (unbounded)"),
         f"normalisation  {norm.rule}: {norm.detail}",
         f"sphere         centre ({', '.join(f'{v:.4g}' for v in norm.center)}), "
         f"radius {norm.radius:.4g} (world units)",

@@ -110,7 +110,8 @@ def check_poses(c2w: np.ndarray, names: list[str], source: str) -> None:
             raise NeuralsurfError(f"{source}: pose of '{names[i]}' contains NaN or inf")
         if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-6:
             raise NeuralsurfError(
-                f"{source}: pose of '{names[i]}' has bottom row {m[3].tolist()}, expected [0, 0, 0, 1]"
+                f"{source}: pose of '{names[i]}' has bottom row {m[3].tolist()}, "
+                "expected [0, 0, 0, 1]"
             )
         r = m[:3, :3]
         err = np.abs(r @ r.T - np.eye(3)).max()

@@ -13,7 +13,10 @@ Format = Literal["auto", "transforms", "neus", "colmap", "synthetic"]
 
 
 def detect_format(path: Path) -> str:
-    """The format of the capture at ``path`` (a folder, a transforms ``.json``, or ``synthetic:NAME``)."""
+    """The format of the capture at ``path``.
+
+    ``path`` is a folder, a transforms ``.json``, or ``synthetic:NAME``.
+    """
     if str(path).startswith("synthetic:"):
         return "synthetic"
     if not path.exists():

@@ -44,7 +44,7 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _similarity(m, label: str) -> np.ndarray:
-    """Check that ``m`` is world = s R p + t (s > 0, R a rotation), as the normalised frame needs."""
+    """Check that ``m`` is world = s R p + t (s > 0, R a rotation): a valid normalised frame."""
     try:
         m = np.asarray(m, np.float64)
     except (TypeError, ValueError):

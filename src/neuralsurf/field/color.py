@@ -23,7 +23,7 @@ class ColorConfig:
 
 
 def spherical_harmonics(d: torch.Tensor, degree: int) -> torch.Tensor:
-    """Real SH basis of bands 0..degree (degree <= 3) at unit directions d: (P, 3) -> (P, (degree+1)^2)."""
+    """Real SH basis of bands 0..degree (<= 3) at unit directions: (P, 3) -> (P, (degree+1)^2)."""
     x, y, z = d.unbind(-1)
     out = [torch.full_like(x, 0.28209479177387814)]
     if degree >= 1:
