@@ -225,8 +225,7 @@ def test_lpips_is_none_without_the_package(monkeypatch):
 
 
 def run_cli(monkeypatch, argv):
-    if eval_cmd not in cli.COMMANDS:
-        monkeypatch.setattr(cli, "COMMANDS", (*cli.COMMANDS, eval_cmd))
+    assert eval_cmd in cli.COMMANDS  # registered in the real CLI
     return cli.main(argv)
 
 
@@ -234,7 +233,7 @@ def test_eval_parser_registers_standalone():
     parser = argparse.ArgumentParser()
     eval_cmd.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["eval", "m.ply", "--gt", "g.ply", "--max-dist", "0.2"])
-    assert args.max_dist == 0.2 and args.tau == 0.01 and args.run is eval_cmd.run
+    assert args.max_dist == 0.2 and args.tau == 0.01 and args.func is eval_cmd.run
 
 
 def test_eval_command(tmp_path, monkeypatch, capsys):
