@@ -87,16 +87,21 @@ def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 12) -> Path:
-    """mp4 when an ffmpeg writer is available, else an animated gif. Returns the path used."""
-    import imageio.v2 as imageio
+    """mp4 when imageio's ffmpeg plugin is installed (imageio-ffmpeg), else an animated gif.
 
+    Returns the path written.
+    """
     try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401 - only checks that the mp4 writer exists
+
         mp4 = path.with_suffix(".mp4")
-        with imageio.get_writer(mp4, fps=fps, macro_block_size=1) as w:
+        with imageio.get_writer(mp4, format="FFMPEG", fps=fps, macro_block_size=1) as w:
             for f in frames:
                 w.append_data(f)
         return mp4
-    except (ImportError, RuntimeError, ValueError, OSError):
+    except (ImportError, RuntimeError, ValueError, OSError, TypeError):
+        path.with_suffix(".mp4").unlink(missing_ok=True)
         gif = path.with_suffix(".gif")
         Image.fromarray(frames[0]).save(
             gif,
