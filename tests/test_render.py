@@ -367,3 +367,20 @@ def test_rays_that_cross_no_occupied_cell_show_the_background():
     assert out.ray_index.numel() == 0
     torch.testing.assert_close(out.rgb, bg.expand(5, 3))
     assert torch.all(out.opacity == 0)
+
+
+def test_orbit_cameras_are_upright_and_look_at_the_origin():
+    """Orbit views keep the training cameras' up direction (an upside-down orbit was seen on
+    spot) and look at the origin from the training cameras' distance."""
+    from neuralsurf import load_scene
+    from neuralsurf.commands.render import orbit_cameras
+
+    scene = load_scene("synthetic:sphere?views=8&size=16", split="all")
+    train_up = -scene.c2w[:, :3, 1].mean(0)
+    for m in orbit_cameras(scene.c2w, 6):
+        r = m[:3, :3]
+        torch.testing.assert_close(r.T @ r, torch.eye(3), atol=1e-5, rtol=0)
+        assert torch.det(r) > 0.99
+        assert float(-r[:, 1] @ train_up) > 0.5  # image up is world up
+        to_origin = -m[:3, 3] / m[:3, 3].norm()
+        assert float(r[:, 2] @ to_origin) > 0.999

@@ -77,7 +77,7 @@ def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
             math.cos(elev) * (math.cos(phi) * a + math.sin(phi) * b) + math.sin(elev) * up
         )
         z = -pos / pos.norm()
-        x = torch.cross(z, -up, dim=0)
+        x = torch.cross(z, up, dim=0)  # OpenCV: x = y × z with y = -up
         x = x / x.norm()
         y = torch.cross(z, x, dim=0)
         m = torch.eye(4)
