@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 
+from neuralsurf import atomic as atomic_io
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.eval.geometry import point_to_mesh_distance, sample_surface
 from neuralsurf.mesh import (
@@ -222,15 +223,15 @@ def test_save_is_atomic(tmp_path, monkeypatch):
     assert path.read_bytes() == b"old"
 
     monkeypatch.undo()
-    real_replace = mesh_io.os.replace
+    real_replace = atomic_io.os.replace
 
     def failing_replace(src, dst):
         raise OSError("no")
 
-    monkeypatch.setattr(mesh_io.os, "replace", failing_replace)
+    monkeypatch.setattr(atomic_io.os, "replace", failing_replace)
     with pytest.raises(OSError):
         save_mesh(mesh, path)
-    monkeypatch.setattr(mesh_io.os, "replace", real_replace)
+    monkeypatch.setattr(atomic_io.os, "replace", real_replace)
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["m.ply"]
     with pytest.raises(NeuralsurfError, match="unknown format"):

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuralsurf.atomic import atomic_write
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.eval.geometry import GeometryMetrics, cull_points, evaluate_geometry
 from neuralsurf.eval.image import lpips_or_none, psnr, ssim
 from neuralsurf.mesh.extract import Mesh
-from neuralsurf.mesh.io import atomic_write, load_geometry, load_mesh
+from neuralsurf.mesh.io import load_geometry, load_mesh
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from neuralsurf.atomic import atomic_write
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.mesh.extract import Mesh
 
@@ -25,23 +24,6 @@ class PointCloud:
 
     def __post_init__(self) -> None:
         self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
-
-
-def atomic_write(path: Path | str, data: bytes) -> None:
-    """Write data to path through a temporary file in the same folder and ``os.replace``: the
-    target is either untouched or complete, and nothing is left behind on failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def ply_bytes(mesh: Mesh) -> bytes:
