@@ -148,6 +148,8 @@ def render_rays(
     """
     n_rays = rays_o.shape[0]
     near, far, hit = sphere_intersection(rays_o, rays_d)
+    # The scenery starts where the ray leaves the unit sphere, whatever the occupancy.
+    t_exit = torch.where(hit, far, torch.zeros_like(far))
     if occupancy is not None:
         near, far, hit = occupancy.intervals(rays_o, rays_d, near, far, hit)
         sel = hit.nonzero()[:, 0]
@@ -188,9 +190,6 @@ def render_rays(
     color = scatter((weights[..., None] * rgb).sum(1))
     rest = scatter(trans[:, -1:], 1.0)
     if model.background is not None:
-        # The scenery starts where the ray leaves the unit sphere, whatever the occupancy.
-        _, sphere_far, sphere_hit = sphere_intersection(rays_o, rays_d)
-        t_exit = torch.where(sphere_hit, sphere_far, torch.zeros_like(far))
         bg = _background(model, rays_o, rays_d, t_exit, model.cfg.background.samples, perturb)
         color = color + rest * bg
     elif background_color is not None:

@@ -108,10 +108,7 @@ def step_values(
         lr_factor=lr_factor(cfg, step),
         active_levels=active,
         eps=finite_difference_eps(cfg, active, resolutions),
-        curvature_weight=curvature_weight(cfg, step, active, growth)
-        if levels
-        else cfg.curvature_weight
-        * (min(1.0, step / cfg.curvature_warmup) if cfg.curvature_warmup > 0 else 1.0),
+        curvature_weight=curvature_weight(cfg, step, active, growth),
         cos_anneal=cos_anneal(cfg, step),
     )
 
