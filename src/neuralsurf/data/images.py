@@ -34,6 +34,19 @@ def read_image(path: Path, context: str | None = None) -> np.ndarray:
     return arr
 
 
+def has_alpha(path: Path, context: str | None = None) -> bool:
+    """Whether an image has an alpha channel, from its header alone (no pixel decode).
+
+    Agrees with :func:`read_image` returning 4 channels; a file PIL cannot open goes through
+    :func:`read_image` so the user gets its one-line error.
+    """
+    try:
+        with Image.open(path) as im:
+            return "A" in im.getbands()
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        return read_image(path, context).shape[-1] == 4
+
+
 def read_mask(path: Path, context: str | None = None) -> np.ndarray:
     """Read a mask image as bool (H, W): a pixel is object where its mean value is > 0.5."""
     arr = read_image(path, context)

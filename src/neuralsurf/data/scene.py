@@ -249,8 +249,7 @@ def build_scene(
         return np.ascontiguousarray(rgb), mask
 
     if is_rgba and capture.image_paths:
-        first = imio.read_image(capture.image_paths[idx[0]], labels[idx[0]])
-        if first.shape[-1] == 4:
+        if imio.has_alpha(capture.image_paths[idx[0]], labels[idx[0]]):
             background = capture.alpha_background
             has_masks = True
     scene = Scene(
