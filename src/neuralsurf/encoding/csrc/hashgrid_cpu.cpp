@@ -56,6 +56,15 @@ inline void corners(const float* x, int64_t res, bool dense, int64_t table_size,
   }
 }
 
+// Per-level settings as contiguous tensors of the types the loops read.
+struct Levels {
+  torch::Tensor res, dense, mask;
+  Levels(const torch::Tensor& r, const torch::Tensor& d, const torch::Tensor& m)
+      : res(r.to(torch::kInt64).contiguous()),
+        dense(d.to(torch::kBool).contiguous()),
+        mask(m.to(torch::kFloat32).contiguous()) {}
+};
+
 }  // namespace
 
 torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor resolutions,
@@ -70,12 +79,10 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
   const float* xp = x.data_ptr<float>();
   const float* tp = table.data_ptr<float>();
   float* op = out.data_ptr<float>();
-  auto res = resolutions.to(torch::kInt64).contiguous();
-  auto dn = dense.to(torch::kBool).contiguous();
-  auto mk = mask.to(torch::kFloat32).contiguous();
-  const int64_t* rp = res.data_ptr<int64_t>();
-  const bool* dp = dn.data_ptr<bool>();
-  const float* mp = mk.data_ptr<float>();
+  const Levels lv(resolutions, dense, mask);
+  const int64_t* rp = lv.res.data_ptr<int64_t>();
+  const bool* dp = lv.dense.data_ptr<bool>();
+  const float* mp = lv.mask.data_ptr<float>();
 #pragma omp parallel for schedule(static)
   for (int64_t p = 0; p < n; ++p) {
     Corners c;
@@ -104,12 +111,10 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
   const float* xp = x.data_ptr<float>();
   const float* gp = grad_out.data_ptr<float>();
   float* gt = grad.data_ptr<float>();
-  auto res = resolutions.to(torch::kInt64).contiguous();
-  auto dn = dense.to(torch::kBool).contiguous();
-  auto mk = mask.to(torch::kFloat32).contiguous();
-  const int64_t* rp = res.data_ptr<int64_t>();
-  const bool* dp = dn.data_ptr<bool>();
-  const float* mp = mk.data_ptr<float>();
+  const Levels lv(resolutions, dense, mask);
+  const int64_t* rp = lv.res.data_ptr<int64_t>();
+  const bool* dp = lv.dense.data_ptr<bool>();
+  const float* mp = lv.mask.data_ptr<float>();
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < levels; ++l) {
     if (mp[l] == 0.0f) continue;
