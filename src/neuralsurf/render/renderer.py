@@ -8,6 +8,7 @@ import torch
 
 from neuralsurf.field.gradients import GradientMode, sdf_derivatives
 from neuralsurf.field.model import NeuralSurface
+from neuralsurf.render.jitter import keyed_uniform, random_keys
 from neuralsurf.render.neus import (
     neus_alpha,
     sample_pdf,
@@ -70,14 +71,16 @@ def _sample_depths(
     near: torch.Tensor,
     far: torch.Tensor,
     cfg: SamplingConfig,
-    perturb: bool,
+    keys: torch.Tensor | None,
 ) -> torch.Tensor:
-    """Stratified + hierarchical NeuS importance sampling. Returns sorted depths (R, S)."""
+    """Stratified (jittered by ``keys``, None: regular) + hierarchical NeuS importance
+    sampling. Returns sorted depths (R, S)."""
     n_rays = rays_o.shape[0]
     t = torch.linspace(0.0, 1.0, cfg.coarse, device=rays_o.device)
     z = near[:, None] + (far - near)[:, None] * t[None]
-    if perturb:
-        z = z + (torch.rand_like(z) - 0.5) * ((far - near) / cfg.coarse)[:, None]
+    if keys is not None:
+        u = keyed_uniform(keys, cfg.coarse, stream=0).to(z)
+        z = z + (u - 0.5) * ((far - near) / cfg.coarse)[:, None]
         z = torch.minimum(torch.maximum(z, near[:, None]), far[:, None])
     if cfg.importance_rounds == 0:
         return z
@@ -102,14 +105,15 @@ def _background(
     rays_d: torch.Tensor,
     t_exit: torch.Tensor,
     samples: int,
-    perturb: bool,
+    keys: torch.Tensor | None,
 ) -> torch.Tensor:
     """Colour of the scenery beyond the unit sphere (R, 3), NeRF++ inverted-sphere sampling."""
     n_rays = rays_o.shape[0]
     s = (torch.arange(samples, device=rays_o.device) + 0.5) / samples
     s = s.flip(0).expand(n_rays, samples)
-    if perturb:
-        s = (s + (torch.rand_like(s) - 0.5) / samples).clamp(1e-4, 1.0 - 1e-4)
+    if keys is not None:
+        u = keyed_uniform(keys, samples, stream=1).to(s)
+        s = (s + (u - 0.5) / samples).clamp(1e-4, 1.0 - 1e-4)
     r = 1.0 / s  # radii > 1, increasing along the ray
     b = (rays_o * rays_d).sum(-1, keepdim=True)
     disc = b * b - (rays_o * rays_o).sum(-1, keepdim=True) + r * r
@@ -138,15 +142,21 @@ def render_rays(
     perturb: bool = True,
     laplacian: bool = True,
     occupancy: OccupancyGrid | None = None,
+    ray_keys: torch.Tensor | None = None,
 ) -> RenderOutput:
     """Render rays (R, 3) in the normalised frame.
 
     background_color: (3,) composited behind the object when the model has no background
     network (a scene with a known background); image_index: (R,) for appearance codes;
-    occupancy: skip empty space (rays crossing no occupied cell get no object samples).
+    occupancy: skip empty space (rays crossing no occupied cell get no object samples);
+    ray_keys: (R,) int64 keys of the rays' jitter when ``perturb`` (default: random), see
+    :mod:`neuralsurf.render.jitter`.
     Per-sample outputs cover only the rays that were sampled (``RenderOutput.ray_index``).
     """
     n_rays = rays_o.shape[0]
+    keys = None
+    if perturb:
+        keys = random_keys(n_rays, rays_o.device) if ray_keys is None else ray_keys
     near, far, hit = sphere_intersection(rays_o, rays_d)
     # The scenery starts where the ray leaves the unit sphere, whatever the occupancy.
     t_exit = torch.where(hit, far, torch.zeros_like(far))
@@ -157,7 +167,7 @@ def render_rays(
         sel = torch.arange(n_rays, device=rays_o.device)
     o, d, nr, fr = rays_o[sel], rays_d[sel], near[sel], far[sel]
     n_sel = o.shape[0]
-    z = _sample_depths(model, state, o, d, nr, fr, sampling, perturb)
+    z = _sample_depths(model, state, o, d, nr, fr, sampling, None if keys is None else keys[sel])
     n_samples = z.shape[1]
     sample_dist = ((fr - nr) / sampling.coarse)[:, None]
     dists = torch.cat([z[:, 1:] - z[:, :-1], sample_dist], -1)
@@ -190,7 +200,7 @@ def render_rays(
     color = scatter((weights[..., None] * rgb).sum(1))
     rest = scatter(trans[:, -1:], 1.0)
     if model.background is not None:
-        bg = _background(model, rays_o, rays_d, t_exit, model.cfg.background.samples, perturb)
+        bg = _background(model, rays_o, rays_d, t_exit, model.cfg.background.samples, keys)
         color = color + rest * bg
     elif background_color is not None:
         color = color + rest * background_color.to(color)
