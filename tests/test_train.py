@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny import TINY_SET
 
 from neuralsurf.cli import main
 from neuralsurf.encoding.hashgrid import HashGridConfig
@@ -220,29 +221,6 @@ def test_existing_run_needs_resume(tmp_path):
         Trainer(tiny_config(1), DataSpec(SCENE), run)
     with pytest.raises(NeuralsurfError, match="no checkpoint"):
         Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "empty", resume=True)
-
-
-TINY_SET = [
-    "model.sdf.grid.levels=4",
-    "model.sdf.grid.log2_table=12",
-    "model.sdf.grid.min_res=8",
-    "model.sdf.grid.max_res=32",
-    "model.sdf.grid.backend=torch",
-    "model.sdf.hidden=32",
-    "model.sdf.feature_dim=16",
-    "model.color.hidden=32",
-    "model.color.layers=1",
-    "sampling.coarse=16",
-    "sampling.importance_rounds=1",
-    "sampling.importance=8",
-    "rays_per_step=64",
-    "schedule.warmup=2",
-    "schedule.init_active_levels=2",
-    "log_every=1",
-    "val_every=5",
-    "mesh_resolution=32",
-    "device=cpu",
-]
 
 
 def test_cli_fit_end_to_end(tmp_path, capsys):

@@ -25,7 +25,8 @@ class TrainConfig:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     rays_per_step: int = 512
-    """Rays per optimisation step, drawn from all training images."""
+    """Rays per optimisation step, drawn from all training images. With several processes
+    (torchrun) this is the effective batch of all of them together: each renders its share."""
     downscale: int = 1
     """Integer image downscale factor."""
     seed: int = 0
@@ -51,6 +52,17 @@ class TrainConfig:
     """Marching-cubes resolution of the mesh written when training ends (0: no mesh)."""
     mesh_block: int = 128
     """Block size of the block-wise mesh extraction."""
+    mesh_components: Literal["all", "largest", "auto"] = "auto"
+    """What the final mesh keeps: every connected component, the largest one, or ``auto``:
+    the largest for a single-object capture (known background colour or masks: floaters
+    outside the object are then artefacts), all of them for scenes."""
+    fault_patience: int = 5
+    """Consecutive steps with a non-finite loss or gradient (each skipped) before training
+    rolls back to the last checkpoint."""
+    fault_lr_factor: float = 0.5
+    """Learning-rate factor applied at each roll-back."""
+    fault_max_rollbacks: int = 3
+    """Roll-backs allowed before training stops with an error."""
 
 
 def to_dict(cfg: Any) -> dict:
@@ -139,7 +151,56 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
         if parts[-1] not in node:
             raise NeuralsurfError(f"unknown setting '{key}'")
         node[parts[-1]] = value
-    return from_dict(TrainConfig, data)
+    return check(from_dict(TrainConfig, data))
+
+
+def check(cfg: TrainConfig) -> TrainConfig:
+    """Reject counts and rates no run can use (a type check cannot: ``rays_per_step=-4`` is
+    an integer), naming the setting; returns ``cfg``."""
+    grid, sched = cfg.model.sdf.grid, cfg.schedule
+    minimum = {
+        "rays_per_step": (cfg.rays_per_step, 1),
+        "downscale": (cfg.downscale, 1),
+        "threads": (cfg.threads, 0),
+        "log_every": (cfg.log_every, 1),
+        "val_every": (cfg.val_every, 0),
+        "val_downscale": (cfg.val_downscale, 1),
+        "checkpoint_every": (cfg.checkpoint_every, 0),
+        "render_chunk": (cfg.render_chunk, 1),
+        "mesh_resolution": (cfg.mesh_resolution, 0),
+        "mesh_block": (cfg.mesh_block, 4),
+        "sampling.coarse": (cfg.sampling.coarse, 1),
+        "sampling.importance_rounds": (cfg.sampling.importance_rounds, 0),
+        "sampling.importance": (cfg.sampling.importance, 0),
+        "sampling.occupancy_res": (cfg.sampling.occupancy_res, 0),
+        "sampling.occupancy_every": (cfg.sampling.occupancy_every, 1),
+        "model.sdf.grid.levels": (grid.levels, 0),
+        "model.sdf.grid.features": (grid.features, 1),
+        "model.sdf.grid.log2_table": (grid.log2_table, 1),
+        "model.sdf.grid.min_res": (grid.min_res, 2),
+        "model.sdf.grid.max_res": (grid.max_res, grid.min_res),
+        "model.sdf.hidden": (cfg.model.sdf.hidden, 1),
+        "model.sdf.layers": (cfg.model.sdf.layers, 1),
+        "model.sdf.feature_dim": (cfg.model.sdf.feature_dim, 1),
+        "model.color.hidden": (cfg.model.color.hidden, 1),
+        "model.color.layers": (cfg.model.color.layers, 1),
+        "model.background.samples": (cfg.model.background.samples, 1),
+        "schedule.iterations": (sched.iterations, 1),
+        "schedule.warmup": (sched.warmup, 0),
+        "schedule.level_steps": (sched.level_steps, 1),
+        "schedule.init_active_levels": (sched.init_active_levels, 1),
+    }
+    for name, (value, least) in minimum.items():
+        if value < least:
+            raise NeuralsurfError(f"setting '{name}' must be at least {least}, got {value}")
+    if 0 < cfg.mesh_resolution < 8:
+        raise NeuralsurfError(
+            f"setting 'mesh_resolution' must be 0 (no mesh) or at least 8, got "
+            f"{cfg.mesh_resolution}"
+        )
+    if not sched.lr > 0:
+        raise NeuralsurfError(f"setting 'schedule.lr' must be positive, got {sched.lr}")
+    return cfg
 
 
 def save_json(cfg: TrainConfig) -> str:

@@ -10,15 +10,27 @@ def rgb_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().mean()
 
 
-def eikonal(gradient: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """mean (|grad f| - 1)^2 over valid samples. gradient: (R, S, 3), valid: (R, S)."""
+def _count(valid: torch.Tensor, count: torch.Tensor | None) -> torch.Tensor:
+    return valid.sum().clamp_min(1) if count is None else count
+
+
+def eikonal(
+    gradient: torch.Tensor, valid: torch.Tensor, count: torch.Tensor | None = None
+) -> torch.Tensor:
+    """mean (|grad f| - 1)^2 over valid samples. gradient: (R, S, 3), valid: (R, S).
+
+    ``count`` replaces the number of valid samples as the divisor (multi-process training
+    divides by a count over all processes)."""
     res = (gradient.norm(dim=-1) - 1.0) ** 2
-    return (res * valid).sum() / valid.sum().clamp_min(1)
+    return (res * valid).sum() / _count(valid, count)
 
 
-def curvature(laplacian: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """mean |Laplacian f| over valid samples. laplacian, valid: (R, S)."""
-    return (laplacian.abs() * valid).sum() / valid.sum().clamp_min(1)
+def curvature(
+    laplacian: torch.Tensor, valid: torch.Tensor, count: torch.Tensor | None = None
+) -> torch.Tensor:
+    """mean |Laplacian f| over valid samples. laplacian, valid: (R, S); ``count`` as in
+    :func:`eikonal`."""
+    return (laplacian.abs() * valid).sum() / _count(valid, count)
 
 
 def mask_bce(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -1,9 +1,14 @@
 """The training loop: rays from all images, schedules applied in one spot, logs, checkpoints.
 
-A run folder holds ``config.json`` (every setting), ``checkpoint.pt`` (atomic, every
-``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end), ``log.jsonl`` (one JSON object
-per logged step, easy to plot), TensorBoard event files in ``tb/``, validation renders in
-``val/``, and ``mesh.ply`` when training ends.
+A run folder holds ``config.json`` (every setting), ``checkpoint.pt`` (atomic: at the start,
+every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end), ``log.jsonl`` (one JSON
+object per logged step, easy to plot), TensorBoard event files in ``tb/``, validation renders
+in ``val/``, and ``mesh.ply`` when training ends.
+
+A step whose loss or gradient is not finite is skipped (the parameters are not touched) and
+logged; after ``fault_patience`` such steps in a row, training rolls back to the last
+checkpoint with a lower learning rate. Under torchrun every process renders its share of the
+step's rays and rank 0 alone writes files (:mod:`neuralsurf.distributed`).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import math
 import os
 import random
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from neuralsurf import distributed
 from neuralsurf.data.load import load_scene
 from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError, where
@@ -61,12 +68,14 @@ class DataSpec:
         )
 
 
-def pick_device(name: str) -> torch.device:
+def pick_device(name: str, index: int = 0) -> torch.device:
+    """``auto``: cuda when available; ``index``: the GPU of this process (torchrun's
+    LOCAL_RANK)."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise NeuralsurfError("--device cuda was asked for but no CUDA device is available")
-    return torch.device(name)
+    return torch.device("cuda", index) if name == "cuda" else torch.device(name)
 
 
 def use_background(cfg: TrainConfig, scene: Scene) -> bool:
@@ -102,6 +111,18 @@ def build_model(cfg: TrainConfig, n_images: int, background: bool) -> NeuralSurf
     return NeuralSurface(cfg.model, n_images=n_images, background=background)
 
 
+class RayRenderer(torch.nn.Module):
+    """:func:`render_rays` as a module call, so that DistributedDataParallel sees the forward
+    pass whose backward it synchronises."""
+
+    def __init__(self, model: NeuralSurface):
+        super().__init__()
+        self.model = model
+
+    def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor, **kwargs):
+        return render_rays(self.model, rays_o, rays_d, **kwargs)
+
+
 class Trainer:
     """Owns the scene, the model, the optimiser and the run folder."""
 
@@ -119,9 +140,17 @@ class Trainer:
                 "or choose another --output"
             )
         self.cfg, self.data = cfg, data
-        self.device = pick_device(cfg.device)
+        self.group = distributed.from_env(cfg.device)
+        if cfg.rays_per_step % self.group.world:
+            raise NeuralsurfError(
+                f"rays_per_step={cfg.rays_per_step} must be a multiple of the number of "
+                f"processes ({self.group.world})"
+            )
+        self.device = pick_device(cfg.device, self.group.local_rank)
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
+        elif self.device.type == "cpu" and self.group.local_world > 1:
+            torch.set_num_threads(max(1, threads_default() // self.group.local_world))
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         try:
@@ -154,8 +183,17 @@ class Trainer:
             )
         self.step = 0
         self.elapsed = 0.0
+        self.lr_scale = 1.0  # lowered by fault roll-backs
+        self.rollbacks = 0
         if state is not None:
             self._restore(state)
+        self.renderer: torch.nn.Module = RayRenderer(self.model)
+        if self.group.active:
+            self.renderer = torch.nn.parallel.DistributedDataParallel(
+                self.renderer,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                broadcast_buffers=False,  # the model's buffers are constants
+            )
         self._stop_signal: int | None = None
 
     def _adam_kwargs(self) -> dict:
@@ -180,6 +218,9 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
             "elapsed": self.elapsed,
+            "lr_scale": self.lr_scale,
+            "rollbacks": self.rollbacks,
+            "world": self.group.world,
             "config": to_dict(self.cfg),
             "data": to_dict(self.data),
             "scene": {
@@ -208,6 +249,8 @@ class Trainer:
             ) from None
         self.step = int(state["step"])
         self.elapsed = float(state["elapsed"])
+        self.lr_scale = float(state.get("lr_scale", 1.0))
+        self.rollbacks = int(state.get("rollbacks", 0))
         if self.occupancy is not None and state.get("occupancy") is not None:
             self.occupancy.occupied = state["occupancy"].to(self.device)
         rng = state["rng"]
@@ -219,27 +262,59 @@ class Trainer:
             torch.cuda.set_rng_state_all(rng["cuda"])
 
     def save(self) -> None:
-        save_checkpoint(self.run_dir / CHECKPOINT, self.state_dict())
+        if self.group.main:
+            save_checkpoint(self.run_dir / CHECKPOINT, self.state_dict())
+
+    def roll_back(self) -> None:
+        """Return to the last checkpoint with a lower learning rate; the batch generator goes
+        on, so the steps are redone on fresh rays."""
+        if self.rollbacks >= self.cfg.fault_max_rollbacks:
+            raise NeuralsurfError(
+                f"training keeps producing non-finite values (step {self.step}, after "
+                f"{self.rollbacks} roll-backs to the last checkpoint with a lower learning "
+                "rate): the data or the settings are broken"
+            )
+        self.group.barrier()  # rank 0 has finished any checkpoint it was writing
+        state = load_checkpoint(self.run_dir / CHECKPOINT)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        if self.occupancy is not None and state.get("occupancy") is not None:
+            self.occupancy.occupied = state["occupancy"].to(self.device)
+        self.lr_scale *= self.cfg.fault_lr_factor
+        self.rollbacks += 1
 
     # -- one step --------------------------------------------------------------------------
-    def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Random pixels of random training images: image index (R,), pixels (R, 2) (col, row)."""
+    def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This process's share of the step's random pixels of random training images:
+        image index (r,), pixels (r, 2) (col, row), rows (r,), and the rays' jitter keys (r,).
+
+        Every process draws the whole batch from the same generator and keeps its slice, so
+        the rays of a step (and their jitter) do not depend on the number of processes.
+        """
         n = self.cfg.rays_per_step
         g = self.generator
         idx = torch.randint(0, len(self.scene), (n,), generator=g)
         cols = torch.randint(0, self.scene.width, (n,), generator=g)
         rows = torch.randint(0, self.scene.height, (n,), generator=g)
-        return idx, torch.stack([cols, rows], -1), rows
+        keys = self.step * n + torch.arange(n, dtype=torch.int64)
+        share = slice(
+            self.group.rank * n // self.group.world, (self.group.rank + 1) * n // self.group.world
+        )
+        return idx[share], torch.stack([cols, rows], -1)[share], rows[share], keys[share]
 
     def train_step(self) -> dict[str, float]:
+        """One optimisation step; ``metrics["fault"]`` is 1 when it was skipped because the
+        loss or a gradient was not finite (the parameters are then untouched)."""
         cfg = self.cfg
         values = step_values(cfg.schedule, self.step, self.resolutions, self.growth)
+        lr = cfg.schedule.lr * values.lr_factor * self.lr_scale
         for group in self.optimizer.param_groups:
-            group["lr"] = cfg.schedule.lr * values.lr_factor
+            group["lr"] = lr
         state = field_state(self.model, cfg, values)
         if self.occupancy is not None and self.step % cfg.sampling.occupancy_every == 0:
             self.occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
-        idx, pixels, rows = self.sample_batch()
+        idx, pixels, rows, keys = self.sample_batch()
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
         idx_d, cols_d, rows_d = (
@@ -248,25 +323,28 @@ class Trainer:
             rows.to(self.device),
         )
         target = self.images[idx_d, rows_d, cols_d]
-        appearance = idx_d if cfg.model.color.appearance_dim > 0 else None
-        out = render_rays(
-            self.model,
+        out = self.renderer(
             rays_o,
             rays_d,
-            state,
-            cfg.sampling,
-            self.bg_color,
-            image_index=appearance,
+            state=state,
+            sampling=cfg.sampling,
+            background_color=self.bg_color,
+            image_index=idx_d if cfg.model.color.appearance_dim > 0 else None,
             perturb=True,
             laplacian=values.curvature_weight > 0,
             occupancy=self.occupancy,
+            ray_keys=keys.to(self.device),
         )
+        # Per-sample means are over the samples of all processes: DDP averages the
+        # processes' gradients, so each divides its sum by (all samples / processes).
+        n_valid = self.group.sum([float(out.valid.sum())], self.device)[0]
+        per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
         l_rgb = losses.rgb_l1(out.rgb, target)
-        l_eik = losses.eikonal(out.gradient, out.valid)
+        l_eik = losses.eikonal(out.gradient, out.valid, per_process)
         loss = l_rgb + cfg.schedule.eikonal_weight * l_eik
         l_curv = torch.zeros(())
         if out.laplacian is not None:
-            l_curv = losses.curvature(out.laplacian, out.valid)
+            l_curv = losses.curvature(out.laplacian, out.valid, per_process)
             loss = loss + values.curvature_weight * l_curv
         l_mask = torch.zeros(())
         if cfg.schedule.mask_weight > 0 and self.masks is not None:
@@ -274,7 +352,11 @@ class Trainer:
             loss = loss + cfg.schedule.mask_weight * l_mask
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        self.optimizer.step()
+        fault = self._non_finite(loss)
+        if fault:
+            self.optimizer.zero_grad(set_to_none=True)
+        else:
+            self.optimizer.step()
         mse = ((out.rgb.detach() - target) ** 2).mean().item()
         return {
             "loss": loss.item(),
@@ -282,8 +364,8 @@ class Trainer:
             "eikonal": l_eik.item(),
             "curvature": l_curv.item(),
             "mask": l_mask.item(),
-            "psnr": -10.0 * math.log10(max(mse, 1e-10)),
-            "lr": cfg.schedule.lr * values.lr_factor,
+            "psnr": -10.0 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan"),
+            "lr": lr,
             "inv_s": self.model.inv_s().item(),
             "active_levels": values.active_levels,
             "eps": values.eps,
@@ -291,7 +373,15 @@ class Trainer:
             "cos_anneal": values.cos_anneal,
             "occupancy": 1.0 if self.occupancy is None else self.occupancy.fraction(),
             "sampled_rays": float(out.ray_index.numel()),
+            "fault": float(fault),
         }
+
+    def _non_finite(self, loss: torch.Tensor) -> bool:
+        """Whether the loss or any gradient is NaN/inf, on any process."""
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        norms = torch._foreach_norm(grads) if grads else []
+        bad = not bool(torch.isfinite(torch.stack([loss.detach(), *norms])).all())
+        return self.group.sum([float(bad)], self.device)[0] > 0
 
     # -- validation ------------------------------------------------------------------------
     def current_state(self) -> FieldState:
@@ -343,16 +433,45 @@ class Trainer:
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
 
+    def _clean_leftovers(self) -> None:
+        """After a crash: drop temporary files of interrupted atomic writes, and log lines
+        beyond the checkpoint being resumed (or torn by the crash)."""
+        for tmp in [*self.run_dir.glob(".*.tmp*"), *self.run_dir.glob("snapshots/.*.tmp*")]:
+            tmp.unlink(missing_ok=True)
+        log = self.run_dir / "log.jsonl"
+        if not log.exists():
+            return
+        kept = []
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and row.get("step", 0) <= self.step:
+                kept.append(line)
+        atomic_write_text(log, "".join(f"{line}\n" for line in kept))
+
     def fit(self, minutes: float | None = None, progress: bool = True) -> dict:
         """Train until the configured iterations or the time budget; returns a summary."""
-        cfg = self.cfg
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.run_dir / "config.json", save_json(cfg))
-        atomic_write_text(self.run_dir / "data.json", json.dumps(to_dict(self.data), indent=2))
-        from torch.utils.tensorboard import SummaryWriter
+        cfg, main = self.cfg, self.group.main
+        writer = log_file = None
+        if main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            self._clean_leftovers()
+            atomic_write_text(self.run_dir / "config.json", save_json(cfg))
+            atomic_write_text(self.run_dir / "data.json", json.dumps(to_dict(self.data), indent=2))
+            if not (self.run_dir / CHECKPOINT).exists():
+                self.save()  # something to roll back to, and to resume from after a crash
+            from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(self.run_dir / "tb"))
-        log_file = open(self.run_dir / "log.jsonl", "a")  # noqa: SIM115 - closed in finally
+            writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
+            log_file = open(self.run_dir / "log.jsonl", "a")  # noqa: SIM115 - closed in finally
+        if self.group.active and main:
+            tqdm.write(
+                f"training on {self.group.world} processes ({self.device.type}): "
+                f"{cfg.rays_per_step} rays per step in all, "
+                f"{cfg.rays_per_step // self.group.world} per process"
+            )
         old_handlers = {
             s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)
         }
@@ -360,20 +479,33 @@ class Trainer:
         bar = tqdm(
             total=cfg.schedule.iterations,
             initial=self.step,
-            disable=not progress,
+            disable=not (progress and main),
             dynamic_ncols=True,
             desc="fit",
         )
+
+        def log(row: dict) -> None:
+            if log_file is not None:
+                log_file.write(json.dumps(row) + "\n")
+                log_file.flush()
+
         reason = "completed"
         finished = False
         last = {}
+        faults = 0
         window_t, window_steps = time.perf_counter(), 0
         try:
             while self.step < cfg.schedule.iterations:
-                if self._stop_signal is not None:
-                    reason = f"stopped by signal {signal.Signals(self._stop_signal).name}"
+                signalled = self._stop_signal is not None
+                over = budget is not None and self.elapsed >= budget
+                # Every process stops at the same step, whichever saw the reason.
+                stop = self.group.sum([float(signalled), float(over)], self.device)
+                if stop[0] > 0:
+                    name = signal.Signals(self._stop_signal).name if signalled else "a signal"
+                    reason = f"stopped by {name}"
+                    self._stop_signal = self._stop_signal or signal.SIGTERM
                     break
-                if budget is not None and self.elapsed >= budget:
+                if stop[1] > 0:
                     reason = f"time budget of {minutes:g} min reached"
                     break
                 t0 = time.perf_counter()
@@ -381,8 +513,38 @@ class Trainer:
                 self.step += 1
                 self.elapsed += time.perf_counter() - t0
                 window_steps += 1
-                if not all(math.isfinite(v) for v in (metrics["loss"],)):
-                    raise NeuralsurfError(f"loss became non-finite at step {self.step}")
+                if metrics.pop("fault"):
+                    faults += 1
+                    log({"step": self.step, "fault": "non-finite loss or gradient", "run": faults})
+                    if main:
+                        tqdm.write(
+                            f"warning: step {self.step}: non-finite loss or gradient, step "
+                            f"skipped ({faults} in a row)",
+                            file=sys.stderr,
+                        )
+                    if faults >= cfg.fault_patience:
+                        bad_step = self.step
+                        self.roll_back()
+                        faults = 0
+                        log(
+                            {
+                                "step": self.step,
+                                "rollback_from": bad_step,
+                                "lr_scale": self.lr_scale,
+                            }
+                        )
+                        if main:
+                            tqdm.write(
+                                f"warning: rolled back from step {bad_step} to the checkpoint "
+                                f"of step {self.step}; learning rate x{self.lr_scale:g}",
+                                file=sys.stderr,
+                            )
+                        bar.reset(total=cfg.schedule.iterations)
+                        bar.update(self.step)
+                        continue
+                    bar.update(1)
+                    continue
+                faults = 0
                 if self.step % cfg.log_every == 0 or self.step == 1:
                     now = time.perf_counter()
                     metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
@@ -390,11 +552,11 @@ class Trainer:
                     window_t, window_steps = now, 0
                     metrics["step"] = self.step
                     metrics["elapsed_s"] = self.elapsed
-                    log_file.write(json.dumps(metrics) + "\n")
-                    log_file.flush()
-                    for k, v in metrics.items():
-                        if k != "step":
-                            writer.add_scalar(f"train/{k}", v, self.step)
+                    log(metrics)
+                    if writer is not None:
+                        for k, v in metrics.items():
+                            if k != "step":
+                                writer.add_scalar(f"train/{k}", v, self.step)
                     bar.set_postfix(
                         loss=f"{metrics['loss']:.4f}",
                         psnr=f"{metrics['psnr']:.2f}",
@@ -403,13 +565,11 @@ class Trainer:
                     last = metrics
                 if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                     self.save()
-                if cfg.val_every and self.step % cfg.val_every == 0:
-                    val = self.validate(writer)
-                    log_file.write(json.dumps({"step": self.step, **val}) + "\n")
-                    log_file.flush()
+                if main and cfg.val_every and self.step % cfg.val_every == 0:
+                    log({"step": self.step, **self.validate(writer)})
                 for m in cfg.snapshot_minutes:
                     path = self.run_dir / "snapshots" / f"min{m:g}.pt"
-                    if self.elapsed >= m * 60 and not path.exists():
+                    if main and self.elapsed >= m * 60 and not path.exists():
                         save_checkpoint(path, self.state_dict())
                 bar.update(1)
             finished = True
@@ -419,9 +579,11 @@ class Trainer:
                 signal.signal(s, h)
             if finished:  # never overwrite a good checkpoint with a failed step's state
                 self.save()
-            log_file.close()
-            writer.flush()
-            writer.close()
+            if log_file is not None:
+                log_file.close()
+            if writer is not None:
+                writer.flush()
+                writer.close()
         return {
             "reason": reason,
             "step": self.step,

@@ -1,0 +1,49 @@
+"""Settings that shrink neuralangelo-fast to milliseconds per step, for command-line tests
+(``--set`` items; also read by the torchrun worker ``ddp_worker.py``)."""
+
+TINY_SET = [
+    "model.sdf.grid.levels=4",
+    "model.sdf.grid.log2_table=12",
+    "model.sdf.grid.min_res=8",
+    "model.sdf.grid.max_res=32",
+    "model.sdf.grid.backend=torch",
+    "model.sdf.hidden=32",
+    "model.sdf.feature_dim=16",
+    "model.color.hidden=32",
+    "model.color.layers=1",
+    "sampling.coarse=16",
+    "sampling.importance_rounds=1",
+    "sampling.importance=8",
+    "rays_per_step=64",
+    "schedule.warmup=2",
+    "schedule.init_active_levels=2",
+    "log_every=1",
+    "val_every=5",
+    "mesh_resolution=32",
+    "device=cpu",
+]
+
+DDP_SCENE = "synthetic:torus?views=8&size=24"
+
+# Schedules that do not depend on the run's length (no decay milestones, no annealing), so
+# that k steps then a resume to 2k equal 2k steps; occupancy on, for ragged samples per ray.
+DDP_SET = [
+    *TINY_SET,
+    "schedule.decay_at=[]",
+    "schedule.anneal_end=0",
+    "schedule.level_steps=3",
+    "sampling.occupancy_res=16",
+    "sampling.occupancy_every=4",
+    "val_every=0",
+    "checkpoint_every=0",
+    "threads=1",  # bit-reproducible on CPU (multi-threaded scatter-adds are not)
+]
+
+
+def ddp_config(iterations: int):
+    from neuralsurf.train.config import apply_overrides
+    from neuralsurf.train.presets import preset
+
+    cfg = apply_overrides(preset("neuralangelo-fast"), DDP_SET)
+    cfg.schedule.iterations = iterations
+    return cfg
