@@ -9,10 +9,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from neuralsurf.commands import demo, eval, fit, info, mesh, render
+from neuralsurf.commands import demo, eval, fit, info, mesh, process, render
 from neuralsurf.errors import NeuralsurfError
 
-COMMANDS = (info, fit, mesh, eval, render, demo)
+COMMANDS = (info, process, fit, mesh, eval, render, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
