@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from neuralsurf.encoding.cpp import hash_encode_cpu, load_extension
+from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
 
 PRIMES = (1, 2654435761, 805459861)
 CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
@@ -42,10 +43,12 @@ class HashGridConfig:
     """Resolution of the finest level."""
     init_scale: float = 1e-4
     """Table entries start uniform in [-init_scale, init_scale]."""
-    backend: Literal["auto", "torch", "cpp"] = "auto"
+    backend: Literal["auto", "torch", "cpp", "triton"] = "auto"
     """Implementation: ``torch`` (vectorised pure-PyTorch reference, twice differentiable),
-    ``cpp`` (fused C++/OpenMP kernel, gradients to the table only), ``auto`` (``cpp`` on CPU
-    when the points need no gradient and the kernel builds, else ``torch``)."""
+    ``cpp`` (fused C++/OpenMP kernel, gradients to the table only), ``triton`` (fused GPU
+    kernel, gradients to the table and, once, to the points; the reference after one warning
+    where it cannot run), ``auto`` (when the points need no gradient: ``triton`` on CUDA,
+    ``cpp`` on CPU, where they run; else ``torch``)."""
 
 
 def level_resolutions(cfg: HashGridConfig) -> list[int]:
@@ -123,16 +126,23 @@ class HashGrid(nn.Module):
         return self.cfg.levels * self.cfg.features
 
     def forward(self, x: torch.Tensor, level_mask: torch.Tensor | None = None) -> torch.Tensor:
+        args = (x, self.table, self.resolutions, self.dense, level_mask)
         match self.cfg.backend:
             case "torch":
-                return hash_encode(x, self.table, self.resolutions, self.dense, level_mask)
+                return hash_encode(*args)
             case "cpp":
                 if x.requires_grad:
                     raise ValueError("the cpp hash-grid backend gives no gradient to the points")
-                return hash_encode_cpu(x, self.table, self.resolutions, self.dense, level_mask)
+                return hash_encode_cpu(*args)
+            case "triton":
+                if load_kernels(x.device) is not None:
+                    return hash_encode_triton(*args)
+                return hash_encode(*args)
             case "auto":
+                if x.device.type == "cuda" and not x.requires_grad and load_kernels(x.device):
+                    return hash_encode_triton(*args)
                 if x.device.type == "cpu" and not x.requires_grad and load_extension():
-                    return hash_encode_cpu(x, self.table, self.resolutions, self.dense, level_mask)
-                return hash_encode(x, self.table, self.resolutions, self.dense, level_mask)
+                    return hash_encode_cpu(*args)
+                return hash_encode(*args)
             case other:
                 raise ValueError(f"unknown hash-grid backend '{other}'")
