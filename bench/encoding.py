@@ -1,14 +1,20 @@
 """Hash-encoding throughput: forward + backward point-evaluations per second, per backend.
 
     python bench/encoding.py [--points 65536] [--table-log2 19] [--levels 16] [--json out.json]
+        [--peak-gbps 3350]
 
-Each backend runs the same points and table; the table prints points/s and the ratio to the
-pure-PyTorch reference measured in the same run.
+Each backend runs the same points and table: ``torch`` (the reference) and ``cpp`` on CPU and,
+where CUDA is available, ``torch-cuda`` (the reference on the GPU) and ``triton``. The table
+prints points/s, the ratio to the reference on the same device measured in the same run, and
+the memory bandwidth the timing implies: the bytes one forward + backward point-evaluation
+touches (:func:`bytes_per_point`) times points/s, and for GPU rows that as a fraction of
+``--peak-gbps`` (default: an H100 SXM's 3350 GB/s).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 
@@ -16,17 +22,37 @@ import torch
 
 from neuralsurf.encoding.cpp import hash_encode_cpu, load_extension
 from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig, hash_encode
+from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
+
+
+def bytes_per_point(levels: int, features: int, table_log2: int, points: int) -> float:
+    """Nominal memory traffic of one forward + backward point-evaluation, every access counted
+    once as if no cache held it (coarse levels do stay in cache, so a fused kernel can pass
+    100% of the peak): per level, forward gathers 8 corner rows and writes the output
+    (zero-fill and store), backward reads the output gradient and does a read-modify-write
+    of 8 rows of the table gradient; both passes read the point; and the table gradient's
+    zero-fill, shared by the batch."""
+    row = 4 * features
+    per_level = 8 * row + 2 * row + row + 2 * 8 * row
+    return 2 * 12 + levels * per_level + levels * 2**table_log2 * row / points
 
 
 def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> float:
-    grad = torch.randn(x.shape[0], grid.out_dim)
-    for _ in range(2):  # warm-up
+    """Median forward + backward points/s of ``fn`` on x's device."""
+    grad = torch.randn(x.shape[0], grid.out_dim, device=x.device)
+
+    def step():
         fn(x, grid.table, grid.resolutions, grid.dense, None).backward(grad)
+        if x.is_cuda:
+            torch.cuda.synchronize()
+
+    for _ in range(2):  # warm-up (and Triton's compilation)
+        step()
     times = []
     for _ in range(repeats):
         grid.table.grad = None
         t0 = time.perf_counter()
-        fn(x, grid.table, grid.resolutions, grid.dense, None).backward(grad)
+        step()
         times.append(time.perf_counter() - t0)
     return x.shape[0] / sorted(times)[len(times) // 2]
 
@@ -38,30 +64,54 @@ def main() -> None:
     p.add_argument("--levels", type=int, default=16)
     p.add_argument("--features", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--peak-gbps", type=float, default=3350.0)
     p.add_argument("--json")
     args = p.parse_args()
     torch.manual_seed(0)
     x = torch.rand(args.points, 3)
-    backends = {"torch": hash_encode}
+    backends = [("torch", hash_encode, "cpu")]
     if load_extension() is not None:
-        backends["cpp"] = hash_encode_cpu
+        backends.append(("cpp", hash_encode_cpu, "cpu"))
+    if torch.cuda.is_available():
+        backends.append(("torch-cuda", hash_encode, "cuda"))
+        if load_kernels("cuda") is not None:
+            backends.append(("triton", hash_encode_triton, "cuda"))
     results = {}
-    print(f"{'backend':8s} {'table':>6s} {'levels':>6s} {'points/s':>12s} {'vs torch':>9s}")
+    print(
+        f"{'backend':10s} {'table':>6s} {'levels':>6s} {'points/s':>12s} {'vs torch':>9s} "
+        f"{'GB/s':>8s} {'of peak':>8s}"
+    )
     for t in args.table_log2:
-        grid = HashGrid(HashGridConfig(args.levels, args.features, t, 16, 2048))
-        ref = None
-        for name, fn in backends.items():
-            pps = bench(fn, grid, x, args.repeats)
-            ref = ref or pps
+        grid_cpu = HashGrid(HashGridConfig(args.levels, args.features, t, 16, 2048))
+        traffic = bytes_per_point(args.levels, args.features, t, args.points)
+        ref: dict[str, float] = {}
+        for name, fn, device in backends:
+            grid = copy.deepcopy(grid_cpu).to(device)
+            pps = bench(fn, grid, x.to(device), args.repeats)
+            ref.setdefault(device, pps)  # the reference runs first on each device
+            gbps = pps * traffic / 1e9
             key = name if len(args.table_log2) == 1 else f"{name}@{t}"
             results[key] = {
                 "points_per_s": pps,
                 "table_log2": t,
                 "levels": args.levels,
                 "features": args.features,
+                "device": torch.cuda.get_device_name() if device == "cuda" else "cpu",
                 "threads": torch.get_num_threads(),
+                "bytes_per_point": traffic,
+                "gbps": gbps,
             }
-            print(f"{name:8s} {t:6d} {args.levels:6d} {pps:12.0f} {pps / ref:8.1f}x")
+            peak = f"{gbps / args.peak_gbps:8.1%}" if device == "cuda" else f"{'-':>8s}"
+            print(
+                f"{name:10s} {t:6d} {args.levels:6d} {pps:12.0f} {pps / ref[device]:8.1f}x "
+                f"{gbps:8.2f} {peak}"
+            )
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+    print(
+        "GB/s: points/s x the nominal bytes of a forward + backward point-evaluation (no cache "
+        f"reuse, see bytes_per_point); 'of peak' against --peak-gbps {args.peak_gbps:.0f}"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
