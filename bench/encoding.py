@@ -28,12 +28,12 @@ from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
 def bytes_per_point(levels: int, features: int, table_log2: int, points: int) -> float:
     """Nominal memory traffic of one forward + backward point-evaluation, every access counted
     once as if no cache held it (coarse levels do stay in cache, so a fused kernel can pass
-    100% of the peak): per level, forward gathers 8 corner rows and writes the output
-    (zero-fill and store), backward reads the output gradient and does a read-modify-write
-    of 8 rows of the table gradient; both passes read the point; and the table gradient's
-    zero-fill, shared by the batch."""
+    100% of the peak): per level, forward gathers 8 corner rows and writes the output row,
+    backward reads the output gradient and does a read-modify-write of 8 rows of the table
+    gradient; both passes read the point; and the table gradient's zero-fill, shared by the
+    batch."""
     row = 4 * features
-    per_level = 8 * row + 2 * row + row + 2 * 8 * row
+    per_level = 8 * row + row + row + 2 * 8 * row
     return 2 * 12 + levels * per_level + levels * 2**table_log2 * row / points
 
 

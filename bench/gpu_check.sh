@@ -8,7 +8,8 @@
 #      Triton timing implies as a fraction of an H100's peak;
 #   3. bench/train_step.py: a neuralangelo-fast training step on CUDA with the default backend
 #      (auto, which takes the Triton kernel there) and with the pure-PyTorch reference.
-# Run from anywhere with torch and triton installed; results go to $OUT (default: a new temporary folder).
+# Run from anywhere with torch and triton installed; results go to $OUT (default: a new
+# temporary folder).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$(mktemp -d)}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import NoReturn
 
 from neuralsurf.commands import demo, eval, fit, info, mesh, process, render
 from neuralsurf.errors import NeuralsurfError
@@ -15,8 +16,15 @@ from neuralsurf.errors import NeuralsurfError
 COMMANDS = (info, process, fit, mesh, eval, render, demo)
 
 
+class Parser(argparse.ArgumentParser):
+    """Usage mistakes are bad input too: one line on stderr and exit code 2, like every error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"neuralsurf: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="neuralsurf",
         description="Neural surface reconstruction (Neuralangelo): photos to triangle meshes.",
     )

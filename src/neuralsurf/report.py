@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralsurf.train.checkpoint import atomic_write_text
+from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
 
 METRICS_GLOB = "metrics_*.json"
 
@@ -64,7 +64,7 @@ def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
     ax.set_title("PSNR (dB)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    atomic_write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=90))
     plt.close(fig)
     return True
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralsurf.atomic import atomic_write
+from neuralsurf.atomic import atomic_write, check_writable
+from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.eval.geometry import GeometryMetrics, cull_points, evaluate_geometry
 from neuralsurf.eval.image import lpips_or_none, psnr, ssim
@@ -140,14 +141,25 @@ def run_images(args: argparse.Namespace) -> int:
     from neuralsurf.train.run import open_run
 
     r = open_run(args.mesh)
+    check_writable(r.path)
+    if args.json:
+        check_writable(Path(args.json).parent)
     scene = r.data.load(args.split, r.cfg.downscale)
     n = len(scene) if args.max_views <= 0 else min(args.max_views, len(scene))
     occ = r.occupancy()
+    chunks = Chunks(r.cfg.render_chunk, "rays")
     rows, pairs = [], []
     for i in range(n):
         dist = None if scene.distortion is None else scene.distortion[i]
         img = render_camera(
-            r, scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occupancy=occ
+            r,
+            scene.K[i],
+            scene.c2w[i],
+            scene.width,
+            scene.height,
+            dist,
+            occupancy=occ,
+            chunks=chunks,
         )
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
         pairs.append((pred, gt))
@@ -202,6 +214,8 @@ def run(args: argparse.Namespace) -> int:
         raise NeuralsurfError(f"--samples must be at least 1, got {args.samples}")
     if args.max_dist is not None and args.max_dist <= 0:
         raise NeuralsurfError(f"--max-dist must be positive, got {args.max_dist}")
+    for folder in ([run_dir] if run_dir else []) + ([Path(args.json).parent] if args.json else []):
+        check_writable(folder)
     pred = load_mesh(args.mesh)
     gt = load_geometry(args.gt)
     keep = scene_filter(args.cull) if args.cull else None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from neuralsurf.atomic import check_writable
 from neuralsurf.commands.info import add_scene_options
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.errors import NeuralsurfError
@@ -54,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise NeuralsurfError(f"--minutes must be positive, got {args.minutes}")
     if args.iterations is not None and args.iterations <= 0:
         raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
+    check_writable(run_dir)
     if args.resume:
         if args.set or args.device:
             raise NeuralsurfError(

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neuralsurf.atomic import check_writable
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh import Mesh, extract_mesh, keep_largest_component, save_mesh, transform
 from neuralsurf.train.run import Run, open_run
@@ -88,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in MESH_SUFFIXES:
         raise NeuralsurfError(f"output '{out}' must end in {', '.join(MESH_SUFFIXES)}")
     r = open_run(args.run, args.device, args.checkpoint)
-    resolution = args.resolution or r.cfg.mesh_resolution
+    resolution = r.cfg.mesh_resolution if args.resolution is None else args.resolution
+    check_writable(out.parent)
     t0 = time.perf_counter()
     mesh = run_mesh(r, resolution, args.block, args.colors, args.keep_largest)
     save_mesh(mesh, out)

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
+from neuralsurf.atomic import atomic_write_bytes, check_writable
+from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.render.image import ImageRender, depth_to_image, normal_to_image, render_view
 from neuralsurf.train.run import Run, open_run
@@ -86,8 +89,14 @@ def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
     return torch.stack(out)
 
 
+def save_png(pixels: np.ndarray, path: Path) -> None:
+    """(H, W, 3) uint8 as a PNG, atomically."""
+    atomic_write_bytes(path, lambda f: Image.fromarray(pixels).save(f, format="PNG"))
+
+
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 12) -> Path:
-    """mp4 when imageio's ffmpeg plugin is installed (imageio-ffmpeg), else an animated gif.
+    """mp4 when imageio's ffmpeg plugin is installed (imageio-ffmpeg), else an animated gif;
+    either is written under a temporary name and renamed when complete.
 
     Returns the path written.
     """
@@ -96,24 +105,36 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 12) -> Path:
         import imageio_ffmpeg  # noqa: F401 - only checks that the mp4 writer exists
 
         mp4 = path.with_suffix(".mp4")
-        with imageio.get_writer(mp4, format="FFMPEG", fps=fps, macro_block_size=1) as w:
-            for f in frames:
-                w.append_data(f)
+        tmp = mp4.with_name(f".{mp4.name}.tmp.mp4")  # ffmpeg picks the container from the suffix
+        try:
+            with imageio.get_writer(tmp, format="FFMPEG", fps=fps, macro_block_size=1) as w:
+                for f in frames:
+                    w.append_data(f)
+            os.replace(tmp, mp4)
+        finally:
+            tmp.unlink(missing_ok=True)
         return mp4
+    # ffmpeg fails in many ways (missing binary, broken pipe when the disk fills); the gif is
+    # written atomically and reports a full disk itself.
     except (ImportError, RuntimeError, ValueError, OSError, TypeError):
-        path.with_suffix(".mp4").unlink(missing_ok=True)
         gif = path.with_suffix(".gif")
-        Image.fromarray(frames[0]).save(
+        atomic_write_bytes(
             gif,
-            save_all=True,
-            append_images=[Image.fromarray(f) for f in frames[1:]],
-            duration=int(1000 / fps),
-            loop=0,
+            lambda f: Image.fromarray(frames[0]).save(
+                f,
+                format="GIF",
+                save_all=True,
+                append_images=[Image.fromarray(f) for f in frames[1:]],
+                duration=int(1000 / fps),
+                loop=0,
+            ),
         )
         return gif
 
 
-def render_camera(r: Run, K, c2w, width, height, distortion=None, occupancy=None) -> ImageRender:
+def render_camera(
+    r: Run, K, c2w, width, height, distortion=None, occupancy=None, chunks: Chunks | None = None
+) -> ImageRender:
     return render_view(
         r.model,
         K,
@@ -124,9 +145,18 @@ def render_camera(r: Run, K, c2w, width, height, distortion=None, occupancy=None
         r.cfg.sampling,
         r.background_color,
         distortion,
-        chunk=r.cfg.render_chunk,
+        chunk=chunks or r.cfg.render_chunk,
         occupancy=occupancy,
     )
+
+
+def scaled_size(width: int, height: int, downscale: int) -> tuple[int, int]:
+    w, h = width // downscale, height // downscale
+    if w < 1 or h < 1:
+        raise NeuralsurfError(
+            f"--downscale {downscale} leaves no pixels of the run's {width}x{height} views"
+        )
+    return w, h
 
 
 def run(args: argparse.Namespace) -> int:
@@ -136,24 +166,25 @@ def run(args: argparse.Namespace) -> int:
         raise NeuralsurfError(f"--what takes a list among {', '.join(WHAT)}, got '{args.what}'")
     if args.downscale < 1:
         raise NeuralsurfError(f"--downscale must be a positive integer, got {args.downscale}")
+    if args.orbit is not None and (args.orbit < 1 or args.orbit > 3600):
+        raise NeuralsurfError(f"--orbit takes 1 to 3600 views, got {args.orbit}")
     r = open_run(args.run, args.device)
     out = Path(args.output) if args.output else Path(args.run) / "render"
-    out.mkdir(parents=True, exist_ok=True)
     ds = args.downscale
+    chunks = Chunks(r.cfg.render_chunk, "rays")
     if args.orbit is not None:
-        if args.orbit < 1 or args.orbit > 3600:
-            raise NeuralsurfError(f"--orbit takes 1 to 3600 views, got {args.orbit}")
         train = r.data.load("train", r.cfg.downscale)
         K = train.K[0].clone()
         K[:2] /= ds
-        w, h = train.width // ds, train.height // ds
+        w, h = scaled_size(train.width, train.height, ds)
+        check_writable(out)
         videos = {"rgb": [], "normal": []}
         occ = r.occupancy()
         for k, c2w in enumerate(orbit_cameras(train.c2w, args.orbit)):
-            img = render_camera(r, K, c2w, w, h, occupancy=occ)
+            img = render_camera(r, K, c2w, w, h, occupancy=occ, chunks=chunks)
             rgb, shade = to_uint8(img.rgb), to_uint8(shaded_normals(img, c2w))
-            Image.fromarray(rgb).save(out / f"orbit_{k:04d}_rgb.png")
-            Image.fromarray(shade).save(out / f"orbit_{k:04d}_normal.png")
+            save_png(rgb, out / f"orbit_{k:04d}_rgb.png")
+            save_png(shade, out / f"orbit_{k:04d}_normal.png")
             videos["rgb"].append(rgb)
             videos["normal"].append(shade)
             print(f"orbit view {k + 1}/{args.orbit}", flush=True)
@@ -163,25 +194,23 @@ def run(args: argparse.Namespace) -> int:
     split = args.split or "test"
     scene = r.data.load(split, r.cfg.downscale)
     n = len(scene) if args.max_views <= 0 else min(len(scene), args.max_views)
+    w, h = scaled_size(scene.width, scene.height, ds)
+    check_writable(out)
     occ = r.occupancy()
     for i in range(n):
         K = scene.K[i].clone()
         K[:2] /= ds
         dist = None if scene.distortion is None else scene.distortion[i]
-        img = render_camera(
-            r, K, scene.c2w[i], scene.width // ds, scene.height // ds, dist, occupancy=occ
-        )
+        img = render_camera(r, K, scene.c2w[i], w, h, dist, occupancy=occ, chunks=chunks)
         stem = Path(scene.image_names[i]).stem
         if "rgb" in what:
-            Image.fromarray(to_uint8(img.rgb)).save(out / f"{stem}_rgb.png")
+            save_png(to_uint8(img.rgb), out / f"{stem}_rgb.png")
         if "normal" in what:
-            Image.fromarray(to_uint8(normal_to_image(img.normal, scene.c2w[i]))).save(
-                out / f"{stem}_normal.png"
+            save_png(
+                to_uint8(normal_to_image(img.normal, scene.c2w[i])), out / f"{stem}_normal.png"
             )
         if "depth" in what:
-            Image.fromarray(to_uint8(depth_to_image(img.depth, img.opacity))).save(
-                out / f"{stem}_depth.png"
-            )
+            save_png(to_uint8(depth_to_image(img.depth, img.opacity)), out / f"{stem}_depth.png")
         print(f"view {i + 1}/{n}: {scene.image_names[i]}", flush=True)
     print(f"wrote {n} view(s) to {out}")
     return 0

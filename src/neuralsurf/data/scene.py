@@ -193,6 +193,11 @@ def build_scene(
     """Normalise, split, downscale and check a capture. See :class:`Scene`."""
     if downscale < 1 or int(downscale) != downscale:
         raise NeuralsurfError(f"downscale must be a positive integer, got {downscale}")
+    if capture.width < downscale or capture.height < downscale:
+        raise NeuralsurfError(
+            f"{where(capture.root)}: --downscale {downscale} leaves no pixels of its "
+            f"{capture.width}x{capture.height} images"
+        )
     check_poses(capture.c2w, capture.names, capture.source)
     norm = normalize(capture, center=center, radius=radius)
     idx, rule = select_split(capture, split, holdout_every)

@@ -55,7 +55,7 @@ def _launch(kernel, x, table, resolutions, dense, mask, *tensors, **flags) -> No
 
 
 def _forward(x, table, resolutions, dense, mask) -> torch.Tensor:
-    out = torch.zeros(x.shape[0], table.shape[0] * table.shape[2], device=x.device)
+    out = torch.empty(x.shape[0], table.shape[0] * table.shape[2], device=x.device)
     _launch(_kernels.forward_kernel, x, table, resolutions, dense, mask, out)
     return out
 

@@ -56,7 +56,7 @@ def forward_kernel(
     res_ptr,  # (L,) int32
     dense_ptr,  # (L,) int32
     mask_ptr,  # (L,) float32
-    out_ptr,  # (P, L * F) float32, zero-initialised
+    out_ptr,  # (P, L * F) float32
     n_points,
     n_levels,
     table_size,
@@ -84,6 +84,8 @@ def forward_kernel(
             rows = tl.load(corners, mask=fmask[:, None, :], other=0.0)
             acc = tl.sum(rows * (wx * wy * wz)[:, :, None], axis=1)  # (BLOCK, F_PAD)
             tl.store(out_row + lvl * F, acc * m, mask=fmask)
+        else:
+            tl.store(out_row + lvl * F, tl.zeros([BLOCK, F_PAD], dtype=tl.float32), mask=fmask)
         level_table += table_size * F
 
 
@@ -130,7 +132,8 @@ def backward_kernel(
             rows = idx[:, :, None] * F + f[:, None, :]  # (BLOCK, 8, F_PAD)
             if TABLE_GRAD:
                 w = (wx * wy * wz)[:, :, None]
-                tl.atomic_add(level_grad + rows, g * w, mask=fmask[:, None, :])
+                # Relaxed: only the sum matters, not the order the adds land in.
+                tl.atomic_add(level_grad + rows, g * w, mask=fmask[:, None, :], sem="relaxed")
             if X_GRAD:
                 # d w_c / d frac_x = (+1 or -1) wy wz (sign: corner on the +x side), and
                 # d frac / d x = res; likewise along y and z.

@@ -22,6 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
+from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
@@ -63,17 +64,19 @@ def _grid(bounds: Bounds, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     return lo, (hi - lo) / (resolution - 1)
 
 
-def _evaluate(fn: SdfFn, points: np.ndarray, device: torch.device) -> np.ndarray:
-    """fn at points (P, 3) float32, in chunks of CHUNK; returns (P,) float64."""
-    out = np.empty(len(points), dtype=np.float64)
+def _evaluate(fn: SdfFn, points: np.ndarray, device: torch.device, chunks: Chunks) -> np.ndarray:
+    """fn at points (P, 3) float32, in chunks of at most ``chunks.size``; returns (P,) float64."""
+
+    def chunk(start: int, stop: int) -> np.ndarray:
+        x = torch.from_numpy(points[start:stop]).to(device)
+        v = fn(x).reshape(-1)
+        if v.numel() != len(x):
+            raise ValueError(f"sdf_fn returned {v.numel()} values for {len(x)} points")
+        return v.detach().double().cpu().numpy()
+
     with torch.no_grad():
-        for s in range(0, len(points), CHUNK):
-            x = torch.from_numpy(points[s : s + CHUNK]).to(device)
-            v = fn(x).reshape(-1)
-            if v.numel() != len(x):
-                raise ValueError(f"sdf_fn returned {v.numel()} values for {len(x)} points")
-            out[s : s + len(x)] = v.detach().double().cpu().numpy()
-    return out
+        parts = chunks.map(chunk, len(points))
+    return np.concatenate(parts) if parts else np.zeros(0)
 
 
 def _block_mesh(
@@ -138,34 +141,46 @@ def _compact(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None)
 
 
 def sdf_normals(
-    sdf_fn: SdfFn, points: np.ndarray, h: float, device: torch.device | str = "cpu"
+    sdf_fn: SdfFn,
+    points: np.ndarray,
+    h: float,
+    device: torch.device | str = "cpu",
+    chunks: Chunks | None = None,
 ) -> np.ndarray:
     """Unit SDF gradients at points (P, 3) by central differences with step h: (P, 3)."""
+    chunks = chunks or Chunks(CHUNK, "points")
     offsets = np.concatenate([np.eye(3), -np.eye(3)]) * h
     grad = np.empty((len(points), 3))
     step = max(1, CHUNK // 6)
     for s in range(0, len(points), step):
         p = points[s : s + step]
         probe = (p[:, None, :] + offsets[None]).reshape(-1, 3).astype(np.float32)
-        v = _evaluate(sdf_fn, probe, torch.device(device)).reshape(-1, 6)
+        v = _evaluate(sdf_fn, probe, torch.device(device), chunks).reshape(-1, 6)
         grad[s : s + len(p)] = (v[:, :3] - v[:, 3:]) / (2 * h)
     norm = np.linalg.norm(grad, axis=1, keepdims=True)
     return grad / np.maximum(norm, 1e-12)
 
 
 def _colors(
-    color_fn: ColorFn, sdf_fn: SdfFn, vertices: np.ndarray, h: float, device: torch.device
+    color_fn: ColorFn,
+    sdf_fn: SdfFn,
+    vertices: np.ndarray,
+    h: float,
+    device: torch.device,
+    chunks: Chunks,
 ) -> np.ndarray:
-    normals = sdf_normals(sdf_fn, vertices, h, device)
-    out = np.empty((len(vertices), 3), dtype=np.uint8)
+    normals = sdf_normals(sdf_fn, vertices, h, device, chunks)
+
+    def chunk(start: int, stop: int) -> np.ndarray:
+        p = torch.from_numpy(vertices[start:stop].astype(np.float32)).to(device)
+        n = torch.from_numpy(normals[start:stop].astype(np.float32)).to(device)
+        c = color_fn(p, n)
+        c = c.detach().float().cpu().numpy() if isinstance(c, torch.Tensor) else np.asarray(c)
+        return np.round(np.clip(c.reshape(-1, 3), 0, 1) * 255).astype(np.uint8)
+
     with torch.no_grad():
-        for s in range(0, len(vertices), CHUNK):
-            p = torch.from_numpy(vertices[s : s + CHUNK].astype(np.float32)).to(device)
-            n = torch.from_numpy(normals[s : s + CHUNK].astype(np.float32)).to(device)
-            c = color_fn(p, n)
-            c = c.detach().float().cpu().numpy() if isinstance(c, torch.Tensor) else np.asarray(c)
-            out[s : s + len(p)] = np.round(np.clip(c.reshape(-1, 3), 0, 1) * 255)
-    return out
+        parts = chunks.map(chunk, len(vertices))
+    return np.concatenate(parts) if parts else np.zeros((0, 3), np.uint8)
 
 
 def extract_mesh(
@@ -182,7 +197,9 @@ def extract_mesh(
     """Triangle mesh of ``{x : sdf_fn(x) = level}`` inside ``bounds``.
 
     sdf_fn: (P, 3) float32 tensor on ``device`` -> (P,) tensor, negative inside; it is called
-    under ``torch.no_grad()`` with at most ``min(2**18, (block + 1)**3)`` points at a time.
+    under ``torch.no_grad()`` with at most ``min(2**18, (block + 1)**3)`` points at a time
+    (fewer after a GPU out-of-memory error: the chunk halves and is retried, see
+    :class:`~neuralsurf.chunks.Chunks`).
     bounds: ((xmin, ymin, zmin), (xmax, ymax, zmax)); resolution: samples per axis of the whole
     grid; block: cells per axis of one marching-cubes block. color_fn(points (P, 3), normals
     (P, 3)) -> (P, 3) in [0, 1] gives vertex colours; the normals are unit SDF gradients by
@@ -207,6 +224,7 @@ def extract_mesh(
     if block < 1:
         raise NeuralsurfError(f"mesh block size must be at least 1 cell, got {block}")
     device = torch.device(device)
+    chunks = Chunks(CHUNK, "points")
     cells = resolution - 1
     starts = range(0, cells, block)
     corners = [(x, y, z) for x in starts for y in starts for z in starts]
@@ -220,12 +238,12 @@ def extract_mesh(
             stride = block // 8
             probe = [np.unique(np.r_[c[::stride], c[-1:]]) for c in coords]
             pts = np.stack(np.meshgrid(*probe, indexing="ij"), -1).reshape(-1, 3)
-            coarse = _evaluate(sdf_fn, pts, device)
+            coarse = _evaluate(sdf_fn, pts, device, chunks)
             reach = lipschitz * stride * float(step.max()) * 3**0.5
             if np.all(np.isfinite(coarse)) and np.abs(coarse - level).min() > reach:
                 continue
         points = np.stack(np.meshgrid(*coords, indexing="ij"), -1).reshape(-1, 3)
-        vals = _evaluate(sdf_fn, points, device).reshape(shape)
+        vals = _evaluate(sdf_fn, points, device, chunks).reshape(shape)
         del points
         if not np.all(np.isfinite(vals)):
             raise NeuralsurfError(
@@ -242,7 +260,9 @@ def extract_mesh(
     mesh = _weld(keys, pos, faces)
     mesh.vertices = lo + mesh.vertices * step
     if color_fn is not None:
-        mesh.colors = _colors(color_fn, sdf_fn, mesh.vertices, 0.5 * float(step.min()), device)
+        mesh.colors = _colors(
+            color_fn, sdf_fn, mesh.vertices, 0.5 * float(step.min()), device, chunks
+        )
     return mesh
 
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from neuralsurf.chunks import Chunks
 from neuralsurf.data.cameras import camera_rays
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.occupancy import OccupancyGrid
@@ -33,27 +34,31 @@ def render_view(
     sampling: SamplingConfig,
     background_color: torch.Tensor | None,
     distortion: torch.Tensor | None = None,
-    chunk: int = 1024,
+    chunk: int | Chunks = 1024,
     occupancy: OccupancyGrid | None = None,
 ) -> ImageRender:
-    """Render a camera (K (3,3), c2w (4,4) in the normalised frame) at width x height."""
+    """Render a camera (K (3,3), c2w (4,4) in the normalised frame) at width x height.
+
+    ``chunk``: rays rendered at a time; on GPU out-of-memory it halves (a :class:`Chunks`
+    passed in keeps the smaller size for the next views).
+    """
+    if width < 1 or height < 1:
+        raise ValueError(f"cannot render a view of {width} x {height} pixels")
     device = next(model.parameters()).device
     ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     pixels = torch.stack([xs, ys], -1).reshape(-1, 2)
     rays_o, rays_d = camera_rays(
         K.cpu(), c2w.cpu(), pixels, None if distortion is None else distortion.cpu()
     )
-    outs = {k: [] for k in ("rgb", "normal", "depth", "opacity")}
     # Numerical gradients need no graph; analytical ones need autograd even at test time.
     needs_grad = state.gradient_mode == "analytical"
-    for start in range(0, rays_o.shape[0], chunk):
-        o = rays_o[start : start + chunk].to(device)
-        d = rays_d[start : start + chunk].to(device)
+
+    def render_chunk(start: int, stop: int) -> dict[str, torch.Tensor]:
         with torch.set_grad_enabled(needs_grad):
             out = render_rays(
                 model,
-                o,
-                d,
+                rays_o[start:stop].to(device),
+                rays_d[start:stop].to(device),
                 state,
                 sampling,
                 background_color,
@@ -61,11 +66,11 @@ def render_view(
                 laplacian=False,
                 occupancy=occupancy,
             )
-        outs["rgb"].append(out.rgb.detach().cpu())
-        outs["normal"].append(out.normal.detach().cpu())
-        outs["depth"].append(out.depth.detach().cpu())
-        outs["opacity"].append(out.opacity.detach().cpu())
-    cat = {k: torch.cat(v) for k, v in outs.items()}
+        return {k: getattr(out, k).detach().cpu() for k in ("rgb", "normal", "depth", "opacity")}
+
+    chunks = chunk if isinstance(chunk, Chunks) else Chunks(chunk, "rays")
+    parts = chunks.map(render_chunk, rays_o.shape[0])
+    cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     return ImageRender(
         rgb=cat["rgb"].reshape(height, width, 3).clamp(0, 1),
         normal=cat["normal"].reshape(height, width, 3),

@@ -15,7 +15,13 @@ from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
 from neuralsurf.train.config import TrainConfig, from_dict
 from neuralsurf.train.schedules import growth_of, step_values
-from neuralsurf.train.trainer import DataSpec, build_model, field_state, resolutions_of
+from neuralsurf.train.trainer import (
+    DataSpec,
+    build_model,
+    field_state,
+    pick_device,
+    resolutions_of,
+)
 
 
 @dataclass
@@ -64,35 +70,53 @@ class Run:
         return color
 
 
+def _first_problem(exc: RuntimeError) -> str:
+    """The first line of detail of a ``load_state_dict`` error (it lists every mismatch)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    detail = lines[1] if len(lines) > 1 else lines[0] if lines else "unknown mismatch"
+    more = f" (and {len(lines) - 2} more)" if len(lines) > 2 else ""
+    return (detail[:200] + "..." if len(detail) > 200 else detail) + more
+
+
 def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | None = None) -> Run:
     """Open a run folder (its ``checkpoint.pt``, or another checkpoint file of it)."""
     path = Path(path)
     if not path.is_dir():
-        raise NeuralsurfError(f"{where(path)} is not a run folder (it does not exist)")
-    state = load_checkpoint(Path(checkpoint) if checkpoint else path / CHECKPOINT)
-    cfg = from_dict(TrainConfig, state["config"])
-    dev = torch.device(
-        "cuda"
-        if device == "auto" and torch.cuda.is_available()
-        else ("cpu" if device == "auto" else device)
-    )
-    scene = state["scene"]
-    model = build_model(cfg, scene["n_images"], scene["background"])
+        what = "it is a file" if path.exists() else "it does not exist"
+        raise NeuralsurfError(f"{where(path)} is not a run folder ({what})")
+    file = Path(checkpoint) if checkpoint else path / CHECKPOINT
+    state = load_checkpoint(file)
+    try:
+        cfg = from_dict(TrainConfig, state["config"])
+        scene = state["scene"]
+        model = build_model(cfg, scene["n_images"], scene["background"])
+        data = DataSpec(**state["data"])
+        step = int(state["step"])
+        to_world = np.asarray(scene["to_world"], np.float64).reshape(4, 4)
+        bg = scene["background_color"]
+    except NeuralsurfError as exc:
+        raise NeuralsurfError(
+            f"checkpoint {where(file)} has a config this version cannot use: {exc}"
+        ) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise NeuralsurfError(
+            f"checkpoint {where(file)} is incomplete or damaged: {type(exc).__name__} {exc}"
+        ) from None
+    dev = pick_device(device)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as exc:
         raise NeuralsurfError(
-            f"checkpoint {where(path / CHECKPOINT)} does not match its config: {exc}"
+            f"checkpoint {where(file)} does not match its config: {_first_problem(exc)}"
         ) from None
     model.to(dev).eval()
-    bg = scene["background_color"]
     return Run(
         path,
         cfg,
-        DataSpec(**state["data"]),
+        data,
         model,
-        int(state["step"]),
-        np.asarray(scene["to_world"], np.float64),
+        step,
+        to_world,
         None if bg is None else torch.tensor(bg, device=dev),
         dev,
     )
