@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 from pathlib import Path
 
+from neuralsurf import distributed
 from neuralsurf.atomic import check_writable
 from neuralsurf.commands.info import add_scene_options
 from neuralsurf.commands.mesh import run_mesh
@@ -31,7 +35,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         choices=list(PRESETS),
         help="settings to start from (default: neuralangelo-fast)",
     )
-    p.add_argument("--iterations", type=int, help="training steps (schedules scale with it)")
+    p.add_argument(
+        "--iterations",
+        type=int,
+        help="training steps (the learning-rate decay and cos-annealing are fractions of it; "
+        "schedule.level_steps is not)",
+    )
     p.add_argument("--minutes", type=float, help="stop cleanly after this much training time")
     p.add_argument("--resume", action="store_true", help="continue the run in --output")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train")
@@ -45,11 +54,44 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-mesh", action="store_true", help="do not write RUN/mesh.ply at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="train with this many processes on this machine (one per GPU, or CPU processes "
+        "with gloo): runs 'torchrun --standalone --nproc_per_node N -m neuralsurf fit ...'",
+    )
     add_scene_options(p)
     p.set_defaults(func=run)
 
 
+def launch(nproc: int, argv: list[str]) -> int:
+    """Run this same fit command under torchrun with ``nproc`` processes."""
+    rest, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--nproc":
+            skip = True
+        elif not a.startswith("--nproc="):
+            rest.append(a)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+    cmd += [f"--nproc_per_node={nproc}", "-m", "neuralsurf", *rest]
+    return subprocess.call(cmd)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.nproc < 1 or args.nproc > 1024:
+        raise NeuralsurfError(f"--nproc must be between 1 and 1024, got {args.nproc}")
+    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        return launch(args.nproc, args.argv)
+    try:
+        return _fit(args)
+    finally:
+        distributed.shutdown()
+
+
+def _fit(args: argparse.Namespace) -> int:
     run_dir = Path(args.output)
     if args.minutes is not None and args.minutes <= 0:
         raise NeuralsurfError(f"--minutes must be positive, got {args.minutes}")
@@ -83,31 +125,40 @@ def run(args: argparse.Namespace) -> int:
         )
         trainer = Trainer(cfg, data, run_dir)
     summary = trainer.fit(minutes=args.minutes, progress=not args.quiet)
+    main = trainer.group.main
     last = summary["last"]
-    print(
-        f"{summary['reason']} at step {summary['step']} after {summary['elapsed_s']:.0f} s"
-        + (
-            f": loss {last['loss']:.4f}, psnr {last['psnr']:.2f} dB, {last['it_per_s']:.2f} it/s"
-            if last
-            else ""
+    if main:
+        print(
+            f"{summary['reason']} at step {summary['step']} after {summary['elapsed_s']:.0f} s"
+            + (
+                f": loss {last['loss']:.4f}, psnr {last['psnr']:.2f} dB, "
+                f"{last['it_per_s']:.2f} it/s"
+                if last
+                else ""
+            )
         )
-    )
     if summary["interrupted"]:
-        print(f"checkpoint saved; continue with: neuralsurf fit --resume --output {run_dir}")
+        if main:
+            print(f"checkpoint saved; continue with: neuralsurf fit --resume --output {run_dir}")
         return 130
     if not args.no_mesh and trainer.cfg.mesh_resolution > 0:
-        r = open_run(run_dir, trainer.cfg.device)
+        trainer.group.barrier()  # rank 0 has written the final checkpoint
+        r = open_run(run_dir, str(trainer.device))
         mesh = run_mesh(
             r,
             trainer.cfg.mesh_resolution,
             trainer.cfg.mesh_block,
             colors=True,
             keep_largest=False,
-            progress=not args.quiet,
+            progress=not args.quiet and main,
+            group=trainer.group,
         )
-        save_mesh(mesh, run_dir / "mesh.ply")
-        print(
-            f"wrote {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces"
-        )
-    print(f"report: {write_report(run_dir)}")
+        if mesh is not None:
+            save_mesh(mesh, run_dir / "mesh.ply")
+            print(
+                f"wrote {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices, "
+                f"{len(mesh.faces)} faces"
+            )
+    if main:
+        print(f"report: {write_report(run_dir)}")
     return 0
