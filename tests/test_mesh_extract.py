@@ -15,6 +15,7 @@ from neuralsurf.eval.geometry import point_to_mesh_distance, sample_surface
 from neuralsurf.mesh import (
     Mesh,
     PointCloud,
+    crop_to_sphere,
     extract_mesh,
     keep_largest_component,
     load_geometry,
@@ -175,6 +176,29 @@ def test_chunked_sdf_calls():
 def test_non_finite_sdf_is_an_error():
     with pytest.raises(NeuralsurfError, match="NaN"):
         extract(lambda p: torch.full((len(p),), float("nan")), 9)
+
+
+def test_crop_to_sphere_drops_only_the_cube_corners():
+    # A sphere inside the unit sphere is untouched; a blob in a cube corner (outside the unit
+    # sphere, where training never samples) is dropped, and so is the part of a plane there.
+    inner = extract(sphere, 33)
+    np.testing.assert_array_equal(crop_to_sphere(inner).faces, inner.faces)
+
+    def with_corner_blob(p: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(sphere(p), (p - 0.85).norm(dim=-1) - 0.1)
+
+    both = extract(with_corner_blob, 65)
+    cropped = crop_to_sphere(both)
+    assert len(cropped.faces) < len(both.faces)
+    assert np.linalg.norm(cropped.vertices, axis=1).max() < 0.7  # only the sphere is left
+    np.testing.assert_allclose(
+        sorted(np.linalg.norm(cropped.vertices, axis=1))[:10],
+        sorted(np.linalg.norm(extract(sphere, 65).vertices, axis=1))[:10],
+    )
+    plane = crop_to_sphere(extract(lambda p: p[:, 2] - 0.2, 33))
+    centroids = plane.vertices[plane.faces].mean(1)
+    assert np.linalg.norm(centroids, axis=1).max() <= 1.0
+    assert np.linalg.norm(centroids[:, :2], axis=1).max() > 0.9  # the disc reaches the sphere
 
 
 def test_keep_largest_component_and_transform():

@@ -9,8 +9,16 @@ from pathlib import Path
 import numpy as np
 
 from neuralsurf.atomic import check_writable
+from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.mesh import Mesh, extract_mesh, keep_largest_component, save_mesh, transform
+from neuralsurf.mesh import (
+    Mesh,
+    crop_to_sphere,
+    extract_mesh,
+    keep_largest_component,
+    save_mesh,
+    transform,
+)
 from neuralsurf.train.run import Run, open_run
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
@@ -48,6 +56,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--keep-largest", action="store_true", help="keep only the largest connected component"
     )
+    p.add_argument(
+        "--no-crop",
+        action="store_true",
+        help="keep the surface in the corners of the cube outside the bounding sphere (never "
+        "seen in training, so usually spurious)",
+    )
     p.add_argument("-o", "--output", help="output file (.ply, .obj, .glb); default RUN/mesh.ply")
     p.add_argument(
         "--checkpoint",
@@ -58,9 +72,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_mesh(
-    run: Run, resolution: int, block: int, colors: bool, keep_largest: bool, progress: bool = True
-) -> Mesh:
-    """Extract a run's surface in the input's world coordinates."""
+    run: Run,
+    resolution: int,
+    block: int,
+    colors: bool,
+    keep_largest: bool,
+    progress: bool = True,
+    group: Group | None = None,
+    crop: bool = True,
+) -> Mesh | None:
+    """Extract a run's surface in the input's world coordinates (None on the processes of a
+    ``group`` other than rank 0, which share the blocks). ``crop``: only the part inside the
+    bounding sphere, the region the run models (:func:`crop_to_sphere`)."""
     if resolution < 8 or resolution > 8192:
         raise NeuralsurfError(f"--resolution must be between 8 and 8192, got {resolution}")
     if block < 4 or block > 1024:
@@ -73,7 +96,12 @@ def run_mesh(
         color_fn=run.color_fn() if colors else None,
         progress=progress,
         device=run.device,
+        group=group,
     )
+    if mesh is None:
+        return None
+    if crop:
+        mesh = crop_to_sphere(mesh)
     if len(mesh.faces) == 0:
         raise NeuralsurfError(
             f"the SDF of run '{run.path}' has no zero level set inside the bounding sphere "
@@ -92,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
     resolution = r.cfg.mesh_resolution if args.resolution is None else args.resolution
     check_writable(out.parent)
     t0 = time.perf_counter()
-    mesh = run_mesh(r, resolution, args.block, args.colors, args.keep_largest)
+    mesh = run_mesh(
+        r, resolution, args.block, args.colors, args.keep_largest, crop=not args.no_crop
+    )
     save_mesh(mesh, out)
     ext = np.ptp(mesh.vertices, axis=0)
     print(

@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from neuralsurf.chunks import Chunks
+from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
@@ -193,7 +194,8 @@ def extract_mesh(
     progress: bool = True,
     device: torch.device | str = "cpu",
     lipschitz: float | None = 2.0,
-) -> Mesh:
+    group: Group | None = None,
+) -> Mesh | None:
     """Triangle mesh of ``{x : sdf_fn(x) = level}`` inside ``bounds``.
 
     sdf_fn: (P, 3) float32 tensor on ``device`` -> (P,) tensor, negative inside; it is called
@@ -215,6 +217,9 @@ def extract_mesh(
     evaluation. L = 2 leaves room for a trained SDF's gradient norm exceeding 1; None turns
     the probe off.
 
+    With a process ``group`` of several processes (torchrun), each marches every
+    ``world``-th block and rank 0 welds all of them: rank 0 returns the mesh, the others None.
+
     The mesh is oriented outward (towards larger values), has no duplicate vertices and no
     degenerate faces, and is identical for every ``block``. Seams are exact when ``sdf_fn`` is
     deterministic per point; a network whose output depends on the batch in its last bits can
@@ -228,6 +233,8 @@ def extract_mesh(
     cells = resolution - 1
     starts = range(0, cells, block)
     corners = [(x, y, z) for x in starts for y in starts for z in starts]
+    group = group or Group()
+    corners = corners[group.rank :: group.world]
     keys, pos, faces = [], [], []
     for corner in tqdm(corners, desc="marching cubes", unit="block", disable=not progress):
         start = np.array(corner, dtype=np.int64)
@@ -257,6 +264,11 @@ def extract_mesh(
             keys.append(k)
             pos.append(p)
             faces.append(f)
+    if group.active:
+        parts = group.gather((keys, pos, faces))
+        if parts is None:
+            return None
+        keys, pos, faces = ([x for part in parts for x in part[i]] for i in range(3))
     mesh = _weld(keys, pos, faces)
     mesh.vertices = lo + mesh.vertices * step
     if color_fn is not None:
@@ -264,6 +276,20 @@ def extract_mesh(
             color_fn, sdf_fn, mesh.vertices, 0.5 * float(step.min()), device, chunks
         )
     return mesh
+
+
+def crop_to_sphere(mesh: Mesh, radius: float = 1.0) -> Mesh:
+    """The faces whose centroid lies within ``radius`` of the origin.
+
+    A run models the scene inside the unit sphere only: no ray sample ever reaches the
+    corners of the cube around it, so the SDF there is unconstrained (hash collisions move it
+    freely) and its zero set there is spurious.
+    """
+    if len(mesh.faces) == 0:
+        return mesh
+    centroid = mesh.vertices[mesh.faces].mean(1)
+    inside = np.einsum("ij,ij->i", centroid, centroid) <= radius * radius
+    return _compact(mesh.vertices, mesh.faces[inside], mesh.colors)
 
 
 def keep_largest_component(mesh: Mesh) -> Mesh:

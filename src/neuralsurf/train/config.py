@@ -52,10 +52,6 @@ class TrainConfig:
     """Marching-cubes resolution of the mesh written when training ends (0: no mesh)."""
     mesh_block: int = 128
     """Block size of the block-wise mesh extraction."""
-    mesh_components: Literal["all", "largest", "auto"] = "auto"
-    """What the final mesh keeps: every connected component, the largest one, or ``auto``:
-    the largest for a single-object capture (known background colour or masks: floaters
-    outside the object are then artefacts), all of them for scenes."""
     fault_patience: int = 5
     """Consecutive steps with a non-finite loss or gradient (each skipped) before training
     rolls back to the last checkpoint."""
