@@ -46,10 +46,15 @@ def _os_error(exc: BaseException | None) -> OSError | None:
     return None
 
 
-def _umask() -> int:
+def _read_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+# Read once, at import: reading means setting it for a moment, which would race with threads
+# that create files (TensorBoard's writer) if done at every write.
+UMASK = _read_umask()
 
 
 @contextmanager
@@ -66,7 +71,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise NeuralsurfError(f"cannot write {where(path)}: {problem(exc)}") from None
     # mkstemp makes the file private (0600); the result should have the permissions any new
     # file gets (0666 less the umask), like the file it replaces would have had.
-    os.fchmod(fd, 0o666 & ~_umask())
+    os.fchmod(fd, 0o666 & ~UMASK)
     os.close(fd)
     tmp = Path(name)
     try:
