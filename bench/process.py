@@ -113,7 +113,8 @@ def main() -> None:
         )
     print()
     print(
-        f"{'dataset':11s} {'px':>4s} {'registered':>10s} {'time s':>7s} {'median %':>9s} "
+        f"{'dataset':11s} {'px':>4s} {'registered':>10s} {'wall s':>7s} {'cpu s':>7s} "
+        f"{'median %':>9s} "
         f"{'max %':>7s}  scene"
     )
     for r in rows:

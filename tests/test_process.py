@@ -292,6 +292,12 @@ def test_object_sphere_covers_the_object_points():
     np.testing.assert_allclose(s.center, [0.2, -0.1, 0.0], atol=0.08)
     assert 1.0 < s.radius < 1.15  # 95th percentile of a uniform ball (0.983) x 1.1
 
+    # Points spread past the cameras (a wall behind the subject): the cameras stay outside.
+    views = ring_views(ball(2000, 6.0))
+    s = choose_sphere(views, "object")
+    nearest = np.linalg.norm(views.c2w[:, :3, 3] - s.center, axis=1).min()
+    assert s.radius == pytest.approx(0.9 * nearest) and "nearest camera" in s.detail
+
 
 def test_scenery_makes_auto_outdoor_and_the_sphere_stays_off_the_cameras():
     scenery = ball(3000, 1.0, seed=1)

@@ -32,9 +32,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-size",
         type=int,
-        default=1600,
+        default=ProcessOptions.max_size,
         metavar="PX",
-        help="shrink images so their longer side is at most PX (default 1600; 0 keeps the size)",
+        help="shrink images so their longer side is at most PX "
+        f"(default {ProcessOptions.max_size}; 0 keeps the size)",
     )
     p.add_argument(
         "--matcher",

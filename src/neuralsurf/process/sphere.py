@@ -9,7 +9,9 @@ cameras ``C``:
   few views see does not count); with masks, those observed inside the mask in most of the
   views that see them. Centre = their median, radius = 95th percentile of their distances to
   it (the ``points`` rule of :mod:`neuralsurf.data.normalize` on the object points), times
-  :data:`MARGIN`.
+  :data:`MARGIN`, and at most :data:`CAMERA_CLEARANCE` times the nearest camera's distance: the
+  cameras look at the object from outside it (a wall behind a mounted head, seen by every view,
+  would otherwise pull the sphere over the cameras).
 - ``outdoor`` — a subject in unbounded scenery (a phone walk-around). The subject is where the
   optical axes meet (least-squares point closest to them); the radius covers the points inside
   the frame of at least 90% of the cameras, kept below :data:`CAMERA_CLEARANCE` times the
@@ -79,12 +81,15 @@ def object_sphere(views: Views) -> Normalization:
             "sphere; pass --scene outdoor or indoor, or --center and --radius to 'fit'"
         )
     center, radius = _points_sphere(views.points[chosen])
-    return Normalization.sphere(
-        center,
-        MARGIN * radius,
-        "object",
-        f"median of the {int(chosen.sum())} SfM points {which}, 95th-percentile radius x {MARGIN}",
+    radius *= MARGIN
+    detail = (
+        f"median of the {int(chosen.sum())} SfM points {which}, 95th-percentile radius x {MARGIN}"
     )
+    nearest = float(np.linalg.norm(views.c2w[:, :3, 3] - center, axis=1).min())
+    if radius > CAMERA_CLEARANCE * nearest:
+        radius = CAMERA_CLEARANCE * nearest
+        detail += f", cut to {CAMERA_CLEARANCE} x the nearest camera's distance"
+    return Normalization.sphere(center, radius, "object", detail)
 
 
 def converging(views: Views) -> tuple[np.ndarray, float]:
