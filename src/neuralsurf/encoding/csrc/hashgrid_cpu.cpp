@@ -41,11 +41,13 @@ inline void corners(const float* x, int64_t res, bool dense, int64_t table_size,
     const int64_t i = base[0] + (k & 1), j = base[1] + ((k >> 1) & 1), l = base[2] + ((k >> 2) & 1);
     int64_t index;
     if (dense) {
-      index = (i + stride * (j + stride * l)) % table_size;
+      // A dense level's grid fits the table: the index is already in range.
+      index = i + stride * (j + stride * l);
     } else {
       const uint32_t h = static_cast<uint32_t>(i) ^ (static_cast<uint32_t>(j) * kPrime1) ^
                          (static_cast<uint32_t>(l) * kPrime2);
-      index = static_cast<int64_t>(h) % table_size;
+      // The table size is a power of two: the modulo is a mask.
+      index = static_cast<int64_t>(h & static_cast<uint32_t>(table_size - 1));
     }
     c.idx[k] = index;
     // Same evaluation order as the reference: product over x, y, z of (frac or 1 - frac).
@@ -83,6 +85,7 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
   const int64_t* rp = lv.res.data_ptr<int64_t>();
   const bool* dp = lv.dense.data_ptr<bool>();
   const float* mp = lv.mask.data_ptr<float>();
+  TORCH_CHECK((tsize & (tsize - 1)) == 0, "the hash table size must be a power of two");
 #pragma omp parallel for schedule(static)
   for (int64_t p = 0; p < n; ++p) {
     Corners c;
@@ -115,6 +118,7 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
   const int64_t* rp = lv.res.data_ptr<int64_t>();
   const bool* dp = lv.dense.data_ptr<bool>();
   const float* mp = lv.mask.data_ptr<float>();
+  TORCH_CHECK((tsize & (tsize - 1)) == 0, "the hash table size must be a power of two");
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < levels; ++l) {
     if (mp[l] == 0.0f) continue;
