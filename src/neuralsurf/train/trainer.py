@@ -192,7 +192,6 @@ class Trainer:
             self.renderer = torch.nn.parallel.DistributedDataParallel(
                 self.renderer,
                 device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                broadcast_buffers=False,  # the model's buffers are constants
             )
         self._stop_signal: int | None = None
 
