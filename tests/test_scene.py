@@ -6,6 +6,7 @@ the checks are against the cameras that produced the files, not against the load
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -64,6 +65,31 @@ def test_transforms_cameras_match_the_rig(write_transforms):
         np.testing.assert_allclose(uv, want_uv, atol=1e-4)
         # Depths are in normalised units: world depth / radius.
         np.testing.assert_allclose(z * scene.normalization.radius, want_z, rtol=1e-5)
+
+
+def test_transforms_sphere_keys_set_the_normalised_frame(write_transforms, tmp_path):
+    # Neuralangelo's sphere_center/sphere_radius (what 'neuralsurf process' writes) define
+    # the frame, like a NeuS scale_mat; --center/--radius still override them.
+    rig = make_rig()
+    root = write_transforms(rig)
+    data = json.loads((root / "transforms.json").read_text())
+    data.update(sphere_center=[0.1, -0.2, 0.3], sphere_radius=1.7)
+    (root / "transforms.json").write_text(json.dumps(data))
+    norm = load_scene(root, split="all").normalization
+    assert norm.rule == "format" and "sphere_center/radius of transforms.json" in norm.detail
+    np.testing.assert_allclose(norm.center, [0.1, -0.2, 0.3])
+    assert norm.radius == pytest.approx(1.7)
+    user = load_scene(root, split="all", center=(0, 0, 0), radius=2.0).normalization
+    assert user.radius == pytest.approx(2.0)
+    for bad, message in [
+        ({"sphere_center": [0, 0, 0], "sphere_radius": -1}, "'sphere_radius' must be a positive"),
+        ({"sphere_center": [0, 0], "sphere_radius": 1}, "'sphere_center' must be 3 finite"),
+        ({"sphere_radius": 1}, "go together"),
+    ]:
+        broken = {k: v for k, v in data.items() if not k.startswith("sphere_")} | bad
+        (root / "transforms.json").write_text(json.dumps(broken))
+        with pytest.raises(NeuralsurfError, match=message):
+            load_capture(root)
 
 
 def test_transforms_images_are_read_as_written(write_transforms):

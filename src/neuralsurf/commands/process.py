@@ -88,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
     lines += [f"note           {note}" for note in result.notes]
     lines += [
         f"next           check {result.output / 'preview.png'}, then",
-        f"               neuralsurf fit {result.output} --center {center} "
-        f"--radius {s.radius:.6g} -o RUN",
+        f"               neuralsurf fit {result.output} -o RUN   (it reads the sphere from "
+        "transforms.json)",
     ]
     print("\n".join(lines))
     return 0

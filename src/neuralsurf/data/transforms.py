@@ -16,6 +16,7 @@ import numpy as np
 
 from neuralsurf.data.cameras import opengl_to_opencv
 from neuralsurf.data.images import read_image
+from neuralsurf.data.normalize import Normalization
 from neuralsurf.data.scene import Capture
 from neuralsurf.errors import NeuralsurfError, where
 
@@ -136,8 +137,10 @@ def load(path: Path) -> Capture:
     splits: dict[str, list[int]] = {}
     sizes: set[tuple[int, int]] = set()
     notes: list[str] = []
+    region: Normalization | None = None
     for split, file in files.items():
         data = _read_json(file)
+        region = region or _sphere(data, file)
         start = len(names)
         for i, frame in enumerate(data["frames"]):
             label = f"frame {i} of {file.name}"
@@ -193,4 +196,26 @@ def load(path: Path) -> Capture:
         splits=splits or None,
         frame_labels=labels,
         notes=sorted(set(notes)),
+        region=region,
     )
+
+
+def _sphere(data: dict, file: Path) -> Normalization | None:
+    """The bounding sphere in ``sphere_center``/``sphere_radius`` (Neuralangelo's keys, world
+    units, as ``neuralsurf process`` writes them), if the file has one."""
+    if "sphere_center" not in data and "sphere_radius" not in data:
+        return None
+    try:
+        center = np.asarray(data["sphere_center"], dtype=np.float64)
+        radius = float(data["sphere_radius"])
+    except KeyError as exc:
+        raise NeuralsurfError(
+            f"{where(file)}: 'sphere_center' and 'sphere_radius' go together; {exc} is missing"
+        ) from None
+    except (TypeError, ValueError, OverflowError):
+        center, radius = np.zeros(0), float("nan")
+    if center.shape != (3,) or not np.all(np.isfinite(center)):
+        raise NeuralsurfError(f"{where(file)}: 'sphere_center' must be 3 finite numbers")
+    if not np.isfinite(radius) or radius <= 0:
+        raise NeuralsurfError(f"{where(file)}: 'sphere_radius' must be a positive number")
+    return Normalization.sphere(center, radius, "format", f"sphere_center/radius of {file.name}")
