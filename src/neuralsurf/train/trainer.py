@@ -28,6 +28,7 @@ import torch
 from tqdm import tqdm
 
 from neuralsurf import distributed
+from neuralsurf.atomic import atomic_write_bytes, problem
 from neuralsurf.data.load import load_scene
 from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError, where
@@ -420,9 +421,8 @@ class Trainer:
         out_dir.mkdir(exist_ok=True)
         from PIL import Image
 
-        Image.fromarray((row.numpy() * 255).round().astype(np.uint8)).save(
-            out_dir / f"{self.step:07d}.png"
-        )
+        pixels = Image.fromarray((row.numpy() * 255).round().astype(np.uint8))
+        atomic_write_bytes(out_dir / f"{self.step:07d}.png", lambda f: pixels.save(f, "PNG"))
         if writer is not None:
             writer.add_image("val/gt_rgb_normal_depth", row.permute(2, 0, 1), self.step)
             writer.add_scalar("val/psnr", psnr, self.step)
@@ -484,9 +484,14 @@ class Trainer:
         )
 
         def log(row: dict) -> None:
-            if log_file is not None:
+            if log_file is None:
+                return
+            try:
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
+            except OSError as exc:
+                path = where(self.run_dir / "log.jsonl")
+                raise NeuralsurfError(f"cannot write {path}: {problem(exc)}") from None
 
         reason = "completed"
         finished = False
