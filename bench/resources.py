@@ -78,39 +78,25 @@ def main() -> None:
         base = run_child([sys.executable, "-c", "import torch, neuralsurf.cli"])
         rows.append({"step": "import torch + neuralsurf", **base})
 
-        run = work / f"run_ds{args.downscale}"
-        fit = run_child(
-            neuralsurf(
-                "fit", args.data, "-o", str(run), "--preset", args.preset,
-                "--downscale", str(args.downscale), "--iterations", str(args.iterations),
-                "--no-mesh", "--quiet",
-            )
-        )  # fmt: skip
-        rows.append(
-            {
-                "step": f"fit ds {args.downscale}, {args.iterations} it",
+        def fit_row(downscale: int, iterations: int) -> tuple[Path, dict]:
+            run = work / f"run_ds{downscale}"
+            fit = run_child(
+                neuralsurf(
+                    "fit", args.data, "-o", str(run), "--preset", args.preset,
+                    "--downscale", str(downscale), "--iterations", str(iterations),
+                    "--no-mesh", "--quiet",
+                )
+            )  # fmt: skip
+            return run, {
+                "step": f"fit ds {downscale}, {iterations} it",
                 **fit,
                 "checkpoint_mb": (run / "checkpoint.pt").stat().st_size / MB,
                 "run_folder_mb": folder_size(run) / MB,
             }
-        )
 
-        big = work / f"run_ds{args.fit_downscale}"
-        fit2 = run_child(
-            neuralsurf(
-                "fit", args.data, "-o", str(big), "--preset", args.preset,
-                "--downscale", str(args.fit_downscale), "--iterations", str(args.fit_iterations),
-                "--no-mesh", "--quiet",
-            )
-        )  # fmt: skip
-        rows.append(
-            {
-                "step": f"fit ds {args.fit_downscale}, {args.fit_iterations} it",
-                **fit2,
-                "checkpoint_mb": (big / "checkpoint.pt").stat().st_size / MB,
-                "run_folder_mb": folder_size(big) / MB,
-            }
-        )
+        run, row = fit_row(args.downscale, args.iterations)
+        rows.append(row)
+        rows.append(fit_row(args.fit_downscale, args.fit_iterations)[1])
 
         for res in args.resolutions:
             out = work / f"mesh_{res}.ply"
