@@ -239,7 +239,8 @@ class Trainer:
             },
         }
 
-    def _restore(self, state: dict) -> None:
+    def _load_weights(self, state: dict) -> None:
+        """Parameters, optimiser state, step and occupancy grid of a checkpoint."""
         try:
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
@@ -248,11 +249,15 @@ class Trainer:
                 f"checkpoint {where(self.run_dir / CHECKPOINT)} does not match its config: {exc}"
             ) from None
         self.step = int(state["step"])
+        if self.occupancy is not None and state.get("occupancy") is not None:
+            self.occupancy.occupied = state["occupancy"].to(self.device)
+
+    def _restore(self, state: dict) -> None:
+        """Everything of a checkpoint, for an exact resume."""
+        self._load_weights(state)
         self.elapsed = float(state["elapsed"])
         self.lr_scale = float(state.get("lr_scale", 1.0))
         self.rollbacks = int(state.get("rollbacks", 0))
-        if self.occupancy is not None and state.get("occupancy") is not None:
-            self.occupancy.occupied = state["occupancy"].to(self.device)
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         self.generator.set_state(rng["generator"])
@@ -275,12 +280,7 @@ class Trainer:
                 "rate): the data or the settings are broken"
             )
         self.group.barrier()  # rank 0 has finished any checkpoint it was writing
-        state = load_checkpoint(self.run_dir / CHECKPOINT)
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.step = int(state["step"])
-        if self.occupancy is not None and state.get("occupancy") is not None:
-            self.occupancy.occupied = state["occupancy"].to(self.device)
+        self._load_weights(load_checkpoint(self.run_dir / CHECKPOINT))
         self.lr_scale *= self.cfg.fault_lr_factor
         self.rollbacks += 1
 
@@ -337,8 +337,10 @@ class Trainer:
         )
         # Per-sample means are over the samples of all processes: DDP averages the
         # processes' gradients, so each divides its sum by (all samples / processes).
-        n_valid = self.group.sum([float(out.valid.sum())], self.device)[0]
-        per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
+        per_process = None  # one process: each loss counts its own samples
+        if self.group.active:
+            n_valid = self.group.sum([float(out.valid.sum())], self.device)[0]
+            per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
         l_rgb = losses.rgb_l1(out.rgb, target)
         l_eik = losses.eikonal(out.gradient, out.valid, per_process)
         loss = l_rgb + cfg.schedule.eikonal_weight * l_eik
