@@ -7,7 +7,9 @@
 #      table sizes 2^19 and 2^22, F = 8 (official Neuralangelo) at 2^22, with the bandwidth the
 #      Triton timing implies as a fraction of an H100's peak;
 #   3. bench/train_step.py: a neuralangelo-fast training step on CUDA with the default backend
-#      (auto, which takes the Triton kernel there) and with the pure-PyTorch reference.
+#      (auto, which takes the Triton kernel there), with the colour MLP in bf16
+#      (model.color.precision; bench/precision.py measured its colour error), and with the
+#      pure-PyTorch reference.
 # Run from anywhere with torch and triton installed; results go to $OUT (default: a new
 # temporary folder).
 set -euo pipefail
@@ -37,6 +39,8 @@ step encoding_gpu_f8 150 python bench/encoding.py --points 262144 --repeats 3 --
     --table-log2 22 --json "$OUT/encoding_gpu_f8.json"
 step train_step_gpu 180 python bench/train_step.py --preset neuralangelo-fast --set device=cuda \
     --json "$OUT/train_step_gpu.json"
+step train_step_gpu_bf16 180 python bench/train_step.py --preset neuralangelo-fast \
+    --set device=cuda --set model.color.precision=bf16 --json "$OUT/train_step_gpu_bf16.json"
 step train_step_gpu_torch 180 python bench/train_step.py --preset neuralangelo-fast \
     --set device=cuda --set model.sdf.grid.backend=torch --json "$OUT/train_step_gpu_torch.json"
 if [ ${#failed[@]} -ne 0 ]; then

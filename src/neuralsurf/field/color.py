@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -20,6 +21,12 @@ class ColorConfig:
     """View directions are encoded with real spherical harmonics of bands 0..sh_degree."""
     appearance_dim: int = 0
     """Size of the per-image appearance embedding (official: 8 where lighting varies; 0 = off)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Matmuls of the MLP: ``bf16`` runs them under autocast (fp32 accumulate, fp32 output), a
+    speed option for GPUs. ``bench/precision.py`` on a trained Spot run: bf16 colours are
+    67.7 dB PSNR from fp32 (8-bit images quantise at 59 dB). The SDF network has no such
+    setting: bf16 there turns the numerical normals by 2.1 degrees (median; 4.8 at p95) and the
+    curvature Laplacian by 13x its median magnitude."""
 
 
 def spherical_harmonics(d: torch.Tensor, degree: int) -> torch.Tensor:
@@ -87,4 +94,8 @@ class ColorNetwork(nn.Module):
             else:
                 code = self.appearance(image_index)
             parts.append(code)
-        return torch.sigmoid(self.mlp(torch.cat(parts, -1)))
+        inp = torch.cat(parts, -1)
+        if self.cfg.precision == "bf16":
+            with torch.autocast(inp.device.type, dtype=torch.bfloat16):
+                return torch.sigmoid(self.mlp(inp).float())
+        return torch.sigmoid(self.mlp(inp))
