@@ -169,7 +169,7 @@ def test_chunked_sdf_calls():
         sizes.append(len(p))
         return sphere(p)
 
-    extract(fn, 70, block=100)  # one block of 70^3 = 343000 samples > 2^18
+    extract(fn, 70, block=100, lipschitz=None)  # one block of 70^3 = 343000 samples > 2^18
     assert max(sizes) == 1 << 18
 
 
@@ -304,3 +304,27 @@ def test_coarse_probe_skips_empty_blocks_without_changing_the_mesh():
     assert probed < 0.8 * calls["points"]
     np.testing.assert_array_equal(with_probe.vertices, without.vertices)
     np.testing.assert_array_equal(with_probe.faces, without.faces)
+
+
+def test_narrow_band_evaluates_only_near_the_surface_and_keeps_the_mesh():
+    """Inside a block, only the probe sub-cells the surface can cross are evaluated; the mesh
+    equals the full evaluation's, here for a torus and a sphere (an SDF of slope 1.8, within
+    the bound L = 2) crossing blocks of 32 cells in many ways."""
+    calls = {"points": 0}
+
+    def field(x):
+        calls["points"] += x.shape[0]
+        q = torch.stack([torch.linalg.norm(x[:, :2], dim=-1) - 0.5, x[:, 2]], -1)
+        torus = torch.linalg.norm(q, dim=-1) - 0.15
+        ball = torch.linalg.norm(x - torch.tensor([0.3, 0.2, 0.35]), dim=-1) - 0.3
+        return 1.8 * torch.minimum(torus, ball)
+
+    bounds = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    band = extract_mesh(field, bounds, 129, block=32, progress=False)
+    evaluated = calls["points"]
+    calls["points"] = 0
+    full = extract_mesh(field, bounds, 129, block=32, progress=False, lipschitz=None)
+    assert evaluated < 0.5 * calls["points"], (evaluated, calls["points"])
+    assert len(full.faces) > 10_000
+    np.testing.assert_array_equal(band.vertices, full.vertices)
+    np.testing.assert_array_equal(band.faces, full.faces)

@@ -184,6 +184,75 @@ def _colors(
     return np.concatenate(parts) if parts else np.zeros((0, 3), np.uint8)
 
 
+SKIP = np.zeros(0)  # _narrow_band's answer for a block the surface cannot cross
+PROBE_STRIDE = 4
+"""Samples between the narrow band's probes. A trained SDF flattens away from the surface (on
+Spot |sdf| < 0.4 everywhere): on a 512^3 grid, 92% of the samples are within the reach of a
+probe every 16 samples (L = 2), so almost nothing could be skipped; 6.9% within that of a
+probe every 4 samples, whose probes cost 1.7% of a block's evaluations."""
+
+
+def _owners(sub: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For the samples 0..n-1 of one axis cut into sub-cells [sub[k], sub[k+1]]: the sub-cell
+    each sample lies in, and the other one it also bounds (the same one unless the sample is
+    a probe between two sub-cells)."""
+    i = np.arange(n)
+    cells = len(sub) - 1
+    own = np.clip(np.searchsorted(sub, i, side="right") - 1, 0, cells - 1)
+    shared = (i == sub[own]) & (own > 0)
+    return own, np.where(shared, own - 1, own)
+
+
+def _narrow_band(
+    sdf_fn: SdfFn,
+    coords: list[np.ndarray],
+    lipschitz: float,
+    step: np.ndarray,
+    level: float,
+    device: torch.device,
+    chunks: Chunks,
+) -> np.ndarray | None:
+    """One block's sample values, evaluating only the cells the surface can cross.
+
+    The block is probed every :data:`PROBE_STRIDE` samples; the probes cut it into sub-cells.
+    A probe farther than ``reach`` (L times a sub-cell's diagonal) from ``level`` proves that
+    every sub-cell it is a corner of lies on its side of the surface (the SDF changes by at
+    most L per unit length). Those sub-cells' samples get a value on that side (their real
+    values are on that side too, so marching cubes makes no face there, and no vertex position
+    uses them); the samples of the other sub-cells are evaluated. Returns ``SKIP`` when no
+    sub-cell needs evaluating, None when a probe is not finite (the caller evaluates the whole
+    block and reports it).
+    """
+    stride = PROBE_STRIDE
+    sub = [np.unique(np.r_[np.arange(0, len(c), stride), len(c) - 1]) for c in coords]
+    grids = np.meshgrid(*(c[i] for c, i in zip(coords, sub, strict=True)), indexing="ij")
+    probe = _evaluate(sdf_fn, np.stack(grids, -1).reshape(-1, 3), device, chunks)
+    probe = probe.reshape(tuple(len(i) for i in sub)) - level
+    if not np.all(np.isfinite(probe)):
+        return None
+    reach = lipschitz * stride * float(step.max()) * 3**0.5
+    side = np.where(probe > reach, 1, np.where(probe < -reach, -1, 0)).astype(np.int8)
+    n0, n1, n2 = (s - 1 for s in side.shape)
+    # A sub-cell's side: that of any of its 8 corners that is far (they cannot disagree).
+    corners = [side[a : a + n0, b : b + n1, c : c + n2] for a, b, c in np.ndindex(2, 2, 2)]
+    cell_side = np.zeros((n0, n1, n2), np.int8)
+    for corner in corners:
+        cell_side = np.where(cell_side == 0, corner, cell_side)
+    cell_need = cell_side == 0
+    if not cell_need.any():
+        return SKIP
+    owners = [_owners(sub[a], len(coords[a])) for a in range(3)]
+    need = np.zeros(tuple(len(c) for c in coords), bool)
+    for a, b, c in np.ndindex(2, 2, 2):
+        need |= cell_need[np.ix_(owners[0][a], owners[1][b], owners[2][c])]
+    own = cell_side[np.ix_(owners[0][0], owners[1][0], owners[2][0])]
+    vals = level + own * reach  # evaluated samples are overwritten below
+    idx = np.nonzero(need)
+    points = np.stack([coords[a][idx[a]] for a in range(3)], -1)
+    vals[idx] = _evaluate(sdf_fn, points, device, chunks)
+    return vals
+
+
 def extract_mesh(
     sdf_fn: SdfFn,
     bounds: Bounds,
@@ -211,11 +280,11 @@ def extract_mesh(
     Memory: O((block + 1)**3) floats for one block's samples and values, plus the output mesh
     (O(surface cells), kept as vertex keys and positions until welding); never
     O(resolution**3). Blocks whose samples are all on one side of ``level`` are skipped.
-    With ``lipschitz`` L, a block is first probed on a grid 8x coarser: when every probe is
-    farther than L times the probe spacing from ``level``, no surface can pass between them
-    (an SDF changes by at most L per unit length) and the block is skipped without its full
-    evaluation. L = 2 leaves room for a trained SDF's gradient norm exceeding 1; None turns
-    the probe off.
+    With ``lipschitz`` L, a block is first probed on a grid 4x coarser, and only the sub-cells
+    of that grid the surface can cross are evaluated in full (a narrow band around the
+    surface, see :func:`_narrow_band`; an SDF changes by at most L per unit length); a block
+    with none is skipped. L = 2 leaves room for a trained SDF's gradient norm exceeding 1;
+    None evaluates every sample.
 
     With a process ``group`` of several processes (torchrun), each marches every
     ``world``-th block and rank 0 welds all of them: rank 0 returns the mesh, the others None.
@@ -241,17 +310,15 @@ def extract_mesh(
         axes = [np.arange(s, min(s + block, cells) + 1) for s in corner]
         shape = tuple(len(a) for a in axes)
         coords = [(lo[i] + a * step[i]).astype(np.float32) for i, a in enumerate(axes)]
+        vals = None
         if lipschitz is not None and block >= 16:
-            stride = block // 8
-            probe = [np.unique(np.r_[c[::stride], c[-1:]]) for c in coords]
-            pts = np.stack(np.meshgrid(*probe, indexing="ij"), -1).reshape(-1, 3)
-            coarse = _evaluate(sdf_fn, pts, device, chunks)
-            reach = lipschitz * stride * float(step.max()) * 3**0.5
-            if np.all(np.isfinite(coarse)) and np.abs(coarse - level).min() > reach:
+            vals = _narrow_band(sdf_fn, coords, lipschitz, step, level, device, chunks)
+            if vals is SKIP:
                 continue
-        points = np.stack(np.meshgrid(*coords, indexing="ij"), -1).reshape(-1, 3)
-        vals = _evaluate(sdf_fn, points, device, chunks).reshape(shape)
-        del points
+        if vals is None:
+            points = np.stack(np.meshgrid(*coords, indexing="ij"), -1).reshape(-1, 3)
+            vals = _evaluate(sdf_fn, points, device, chunks).reshape(shape)
+            del points
         if not np.all(np.isfinite(vals)):
             raise NeuralsurfError(
                 f"the SDF returned NaN or inf at {np.count_nonzero(~np.isfinite(vals))} grid "
