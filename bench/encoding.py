@@ -1,10 +1,12 @@
 """Hash-encoding throughput: forward + backward point-evaluations per second, per backend.
 
     python bench/encoding.py [--points 65536] [--table-log2 19] [--levels 16] [--json out.json]
-        [--peak-gbps 3350]
+        [--peak-gbps 3350] [--compile]
 
 Each backend runs the same points and table: ``torch`` (the reference) and ``cpp`` on CPU and,
-where CUDA is available, ``torch-cuda`` (the reference on the GPU) and ``triton``. The table
+where CUDA is available, ``torch-cuda`` (the reference on the GPU) and ``triton``. With
+``--compile``, also ``torch.compile`` of the reference (``compile``, ``compile-cuda``; the
+compilation happens in the warm-up and is reported, not timed). The table
 prints points/s, the ratio to the reference on the same device measured in the same run, and
 the memory bandwidth the timing implies: the bytes one forward + backward point-evaluation
 touches (:func:`bytes_per_point`) times points/s, and for GPU rows that as a fraction of
@@ -37,8 +39,9 @@ def bytes_per_point(levels: int, features: int, table_log2: int, points: int) ->
     return 2 * 12 + levels * per_level + levels * 2**table_log2 * row / points
 
 
-def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> float:
-    """Median forward + backward points/s of ``fn`` on x's device."""
+def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> tuple[float, float]:
+    """Median forward + backward points/s of ``fn`` on x's device, and the seconds its two
+    warm-up calls took (compilation, for compiled backends)."""
     grad = torch.randn(x.shape[0], grid.out_dim, device=x.device)
 
     def step():
@@ -46,15 +49,17 @@ def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> float:
         if x.is_cuda:
             torch.cuda.synchronize()
 
-    for _ in range(2):  # warm-up (and Triton's compilation)
+    t0 = time.perf_counter()
+    for _ in range(2):  # warm-up (and Triton's or torch.compile's compilation)
         step()
+    warmup = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         grid.table.grad = None
         t0 = time.perf_counter()
         step()
         times.append(time.perf_counter() - t0)
-    return x.shape[0] / sorted(times)[len(times) // 2]
+    return x.shape[0] / sorted(times)[len(times) // 2], warmup
 
 
 def main() -> None:
@@ -65,6 +70,7 @@ def main() -> None:
     p.add_argument("--features", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--peak-gbps", type=float, default=3350.0)
+    p.add_argument("--compile", action="store_true", help="also time torch.compile(reference)")
     p.add_argument("--json")
     args = p.parse_args()
     torch.manual_seed(0)
@@ -72,14 +78,18 @@ def main() -> None:
     backends = [("torch", hash_encode, "cpu")]
     if load_extension() is not None:
         backends.append(("cpp", hash_encode_cpu, "cpu"))
+    if args.compile:
+        backends.append(("compile", torch.compile(hash_encode, dynamic=False), "cpu"))
     if torch.cuda.is_available():
         backends.append(("torch-cuda", hash_encode, "cuda"))
         if load_kernels("cuda") is not None:
             backends.append(("triton", hash_encode_triton, "cuda"))
+        if args.compile:
+            backends.append(("compile-cuda", torch.compile(hash_encode, dynamic=False), "cuda"))
     results = {}
     print(
         f"{'backend':10s} {'table':>6s} {'levels':>6s} {'points/s':>12s} {'vs torch':>9s} "
-        f"{'GB/s':>8s} {'of peak':>8s}"
+        f"{'GB/s':>8s} {'of peak':>8s} {'warm-up s':>9s}"
     )
     for t in args.table_log2:
         grid_cpu = HashGrid(HashGridConfig(args.levels, args.features, t, 16, 2048))
@@ -87,7 +97,7 @@ def main() -> None:
         ref: dict[str, float] = {}
         for name, fn, device in backends:
             grid = copy.deepcopy(grid_cpu).to(device)
-            pps = bench(fn, grid, x.to(device), args.repeats)
+            pps, warmup = bench(fn, grid, x.to(device), args.repeats)
             ref.setdefault(device, pps)  # the reference runs first on each device
             gbps = pps * traffic / 1e9
             key = name if len(args.table_log2) == 1 else f"{name}@{t}"
@@ -100,11 +110,12 @@ def main() -> None:
                 "threads": torch.get_num_threads(),
                 "bytes_per_point": traffic,
                 "gbps": gbps,
+                "warmup_s": warmup,
             }
             peak = f"{gbps / args.peak_gbps:8.1%}" if device == "cuda" else f"{'-':>8s}"
             print(
                 f"{name:10s} {t:6d} {args.levels:6d} {pps:12.0f} {pps / ref[device]:8.1f}x "
-                f"{gbps:8.2f} {peak}"
+                f"{gbps:8.2f} {peak} {warmup:9.1f}"
             )
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
