@@ -37,7 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="fit a built-in synthetic scene and score its mesh")
     p.add_argument("-o", "--output", default="runs/demo", help="run folder (default runs/demo)")
     p.add_argument("--shape", default="torus", choices=["sphere", "torus", "thin"])
-    p.add_argument("--iterations", type=int, default=600)
+    p.add_argument(
+        "--iterations",
+        type=int,
+        default=3000,
+        help="training steps (default 3000: the torus's hole opens fully; 600 left it filled "
+        "and 1500 left a blob in it)",
+    )
     p.add_argument("--minutes", type=float, default=None, help="stop after this training time")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--quiet", action="store_true")
