@@ -24,25 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralsurf.data import colmap, neus, transforms
+from neuralsurf.data import neus, transforms
 from neuralsurf.data.normalize import normalize
 from neuralsurf.process import ProcessOptions, process
-from neuralsurf.process.align import centre_errors
+from neuralsurf.process.align import align_centres, capture_centres, model_centres
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-def processed_centres(folder: Path) -> dict[str, np.ndarray]:
-    """Image stem -> camera centre (3,) of a processed capture's ``sparse/0`` model."""
-    model = colmap.read_model(folder / "sparse" / "0")
-    return {Path(im.name).stem: im.c2w()[:3, 3] for im in model.images.values()}
-
-
 def compare(found: dict[str, np.ndarray], reference: dict[str, np.ndarray], radius: float):
-    names = sorted(found)
-    errors, sim = centre_errors(
-        np.stack([found[n] for n in names]), np.stack([reference[n] for n in names])
-    )
+    errors, sim = align_centres(found, reference)
     pct = 100 * errors / radius
     return {"median_pct": float(np.median(pct)), "max_pct": float(pct.max())}, sim
 
@@ -68,7 +59,7 @@ def run_one(name: str, source: Path, out: Path, size: int, reference, radius, gt
         "scene": result.scene,
         "sphere_rule": result.sphere.detail,
     }
-    accuracy, sim = compare(processed_centres(out), reference, radius)
+    accuracy, sim = compare(model_centres(out / "sparse" / "0"), reference, radius)
     row.update(accuracy)
     if gt_sphere is not None:
         center, r = gt_sphere
@@ -89,7 +80,7 @@ def main() -> None:
     rows = []
     if "dtu" in args.only:
         cap = neus.load(DATA / "dtu_scan24")
-        reference = {Path(n).stem: c[:3, 3] for n, c in zip(cap.names, cap.c2w, strict=True)}
+        reference = capture_centres(cap)
         sphere = (cap.region.center, cap.region.radius)
         rows.append(
             run_one(
@@ -104,7 +95,7 @@ def main() -> None:
         )
     if "fox" in args.only:
         cap = transforms.load(DATA / "fox")
-        reference = {Path(n).stem: c[:3, 3] for n, c in zip(cap.names, cap.c2w, strict=True)}
+        reference = capture_centres(cap)
         radius = normalize(cap).radius
         rows.append(
             run_one(

@@ -35,12 +35,18 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from neuralsurf.commands.eval import scene_filter
-from neuralsurf.data import colmap, neus
+from neuralsurf.data import neus
 from neuralsurf.data.scene import Capture
 from neuralsurf.eval.geometry import point_to_mesh_distance, sample_surface
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_mesh
-from neuralsurf.process.align import Similarity, umeyama
+from neuralsurf.process.align import (
+    Similarity,
+    align_centres,
+    capture_centres,
+    model_centres,
+    umeyama,
+)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan24"
 
@@ -48,13 +54,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan24"
 def sfm_to_dtu(processed: Path, cap: Capture) -> tuple[Similarity, np.ndarray]:
     """The similarity from the processed capture's SfM frame to DTU's, and the per-camera
     residuals (DTU units) of the centres it was fitted to."""
-    model = colmap.read_model(processed / "sparse" / "0")
-    found = {Path(im.name).stem: im.c2w()[:3, 3] for im in model.images.values()}
-    ref = {Path(n).stem: c[:3, 3] for n, c in zip(cap.names, cap.c2w, strict=True)}
-    names = sorted(found)
-    x, y = np.stack([found[n] for n in names]), np.stack([ref[n] for n in names])
-    sim = umeyama(x, y)
-    return sim, np.linalg.norm(sim.apply(x) - y, axis=1)
+    residual, sim = align_centres(model_centres(processed / "sparse" / "0"), capture_centres(cap))
+    return sim, residual
 
 
 def mapped(mesh: Mesh, sim: Similarity) -> Mesh:

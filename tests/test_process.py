@@ -17,12 +17,19 @@ from PIL import Image
 from tiny import TINY_SET
 
 from neuralsurf.cli import main
-from neuralsurf.data import colmap, neus
+from neuralsurf.data import neus
 from neuralsurf.data.load import load_scene
 from neuralsurf.data.normalize import Normalization
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.process import ProcessOptions, process
-from neuralsurf.process.align import Similarity, centre_errors, umeyama
+from neuralsurf.process.align import (
+    Similarity,
+    align_centres,
+    capture_centres,
+    centre_errors,
+    model_centres,
+    umeyama,
+)
 from neuralsurf.process.frames import frame_selector, read_folder, read_video
 from neuralsurf.process.pipeline import check_output, match_masks
 from neuralsurf.process.preview import outline_points, write_preview
@@ -35,18 +42,12 @@ DTU_SUBSET = (15, 16, 17, 21, 22, 23, 33, 34, 35, 36)
 def dtu_truth(shared_data: Path) -> tuple[dict[str, np.ndarray], float]:
     """Ground-truth camera centres by image stem, and the scene radius (of scale_mat)."""
     cap = neus.load(shared_data / "dtu_scan24")
-    centres = {Path(n).stem: c[:3, 3] for n, c in zip(cap.names, cap.c2w, strict=True)}
-    return centres, cap.region.radius
+    return capture_centres(cap), cap.region.radius
 
 
 def alignment_pct(data: Path, truth: dict[str, np.ndarray], radius: float) -> np.ndarray:
     """Per registered view, the aligned camera-centre error as % of the scene radius."""
-    model = colmap.read_model(data / "sparse" / "0")
-    found = {Path(im.name).stem: im.c2w()[:3, 3] for im in model.images.values()}
-    names = sorted(found)
-    errors, _ = centre_errors(
-        np.stack([found[n] for n in names]), np.stack([truth[n] for n in names])
-    )
+    errors, _ = align_centres(model_centres(data / "sparse" / "0"), truth)
     return 100 * errors / radius
 
 

@@ -3,14 +3,19 @@
 SfM recovers cameras up to a similarity (scale, rotation, translation); :func:`umeyama` finds the
 one that best maps the SfM camera centres onto reference centres in the least-squares sense
 (Umeyama, "Least-squares estimation of transformation parameters between two point patterns",
-PAMI 1991), and :func:`centre_errors` measures what is left.
+PAMI 1991), and :func:`centre_errors` measures what is left; :func:`align_centres` does both
+for centres keyed by image name, as :func:`model_centres` and :func:`capture_centres` give them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from neuralsurf.data import colmap
+from neuralsurf.data.scene import Capture
 
 
 @dataclass
@@ -48,3 +53,25 @@ def centre_errors(sfm: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, S
     reference centre; sfm, reference: (N, 3) matching camera centres."""
     sim = umeyama(sfm, reference)
     return np.linalg.norm(sim.apply(sfm) - reference, axis=1), sim
+
+
+def model_centres(model_dir: Path) -> dict[str, np.ndarray]:
+    """Image stem -> camera centre (3,) of a COLMAP model (e.g. a processed ``DATA/sparse/0``)."""
+    model = colmap.read_model(model_dir)
+    return {Path(im.name).stem: im.c2w()[:3, 3] for im in model.images.values()}
+
+
+def capture_centres(cap: Capture) -> dict[str, np.ndarray]:
+    """Image stem -> camera centre (3,) of a loaded capture."""
+    return {Path(n).stem: c[:3, 3] for n, c in zip(cap.names, cap.c2w, strict=True)}
+
+
+def align_centres(
+    found: dict[str, np.ndarray], reference: dict[str, np.ndarray]
+) -> tuple[np.ndarray, Similarity]:
+    """:func:`centre_errors` of the ``found`` centres against the ``reference`` centres of the
+    same names (every found name must be in the reference), in sorted name order."""
+    names = sorted(found)
+    return centre_errors(
+        np.stack([found[n] for n in names]), np.stack([reference[n] for n in names])
+    )
