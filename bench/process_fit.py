@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from neuralsurf.commands.eval import scene_filter
 from neuralsurf.data import neus
 from neuralsurf.data.scene import Capture
-from neuralsurf.eval.geometry import point_to_mesh_distance, sample_surface
+from neuralsurf.eval.geometry import sample_surface, surface_distances
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_mesh
 from neuralsurf.process.align import (
@@ -64,15 +64,6 @@ def mapped(mesh: Mesh, sim: Similarity) -> Mesh:
 
 
 TAUS = (0.005, 0.01, 0.02)  # F-score thresholds, fractions of the DTU radius
-
-
-def distances(pred: Mesh, ref: Mesh, keep, samples: int = 200_000):
-    """Exact distances of ``pred``'s surface samples to ``ref`` and back, of the samples
-    ``keep`` accepts."""
-    a = sample_surface(pred, samples, seed=1)
-    b = sample_surface(ref, samples, seed=2)
-    a, b = a[keep(a)], b[keep(b)]
-    return point_to_mesh_distance(a, ref), point_to_mesh_distance(b, pred), a
 
 
 def summary(d_pred: np.ndarray, d_ref: np.ndarray, radius: float) -> dict:
@@ -188,7 +179,7 @@ def main() -> None:
     )
 
     def report(name: str, mesh: Mesh, region: str, keep) -> np.ndarray:
-        d_pred, d_ref, pts = distances(mesh, original, keep)
+        d_pred, d_ref, pts = surface_distances(mesh, original, keep=keep)
         r = summary(d_pred, d_ref, radius)
         results[f"{name} / {region}"] = r
         fs = " ".join(f"{r[f'fscore@{t:g}']:7.1%}" for t in TAUS)

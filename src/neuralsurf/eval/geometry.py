@@ -343,26 +343,17 @@ def _mean_within(d: np.ndarray, max_dist: float | None, what: str) -> tuple[floa
     return float(kept.mean()), int(d.size - kept.size)
 
 
-def evaluate_geometry(
+def surface_distances(
     pred: Mesh,
     gt: Mesh | PointCloud | np.ndarray,
-    tau: float = 0.01,
     samples: int = 200_000,
     max_dist: float | None = None,
     seed: int = 0,
     keep: Callable[[np.ndarray], np.ndarray] | None = None,
-) -> GeometryMetrics:
-    """Accuracy, completeness, Chamfer distance and F-score at ``tau`` of ``pred`` against ``gt``.
-
-    ``samples`` points are drawn area-uniformly on each mesh; pred->gt distances are exact
-    point-to-triangle distances, or nearest-GT-point distances when ``gt`` is a point cloud
-    ((P, 3) array or :class:`PointCloud`), whose points are then used directly as the GT
-    samples (a seeded random subset of ``samples`` of them when there are more).
-    ``keep(points (P, 3)) -> (P,) bool`` drops samples of both surfaces before measuring (e.g.
-    parts no camera saw). With ``max_dist`` (DTU style), distances above it are left out of
-    accuracy and completeness (outliers and missing regions stop dominating the means);
-    precision and recall always count every sample, a far one being a miss.
-    """
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distances :func:`evaluate_geometry` measures: of ``pred``'s surface samples to ``gt``
+    and of ``gt``'s samples to ``pred`` (same arguments), and the predicted samples themselves.
+    Returns (d_pred (P,), d_gt (G,), pred_points (P, 3))."""
     if len(pred.faces) == 0:
         raise NeuralsurfError("the predicted mesh has no faces")
     rng = np.random.default_rng(seed)
@@ -383,6 +374,30 @@ def evaluate_geometry(
     else:
         d_pred = cKDTree(gt_pts).query(pred_pts, workers=-1)[0]
     d_gt = point_to_mesh_distance(gt_pts, pred, max_dist)
+    return d_pred, d_gt, pred_pts
+
+
+def evaluate_geometry(
+    pred: Mesh,
+    gt: Mesh | PointCloud | np.ndarray,
+    tau: float = 0.01,
+    samples: int = 200_000,
+    max_dist: float | None = None,
+    seed: int = 0,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> GeometryMetrics:
+    """Accuracy, completeness, Chamfer distance and F-score at ``tau`` of ``pred`` against ``gt``.
+
+    ``samples`` points are drawn area-uniformly on each mesh; pred->gt distances are exact
+    point-to-triangle distances, or nearest-GT-point distances when ``gt`` is a point cloud
+    ((P, 3) array or :class:`PointCloud`), whose points are then used directly as the GT
+    samples (a seeded random subset of ``samples`` of them when there are more).
+    ``keep(points (P, 3)) -> (P,) bool`` drops samples of both surfaces before measuring (e.g.
+    parts no camera saw). With ``max_dist`` (DTU style), distances above it are left out of
+    accuracy and completeness (outliers and missing regions stop dominating the means);
+    precision and recall always count every sample, a far one being a miss.
+    """
+    d_pred, d_gt, _ = surface_distances(pred, gt, samples, max_dist, seed, keep)
     accuracy, pred_out = _mean_within(d_pred, max_dist, "predicted")
     completeness, gt_out = _mean_within(d_gt, max_dist, "ground-truth")
     precision = float(np.mean(d_pred < tau))
@@ -397,8 +412,8 @@ def evaluate_geometry(
         fscore=fscore,
         tau=float(tau),
         max_dist=None if max_dist is None else float(max_dist),
-        n_pred=len(pred_pts),
-        n_gt=len(gt_pts),
+        n_pred=len(d_pred),
+        n_gt=len(d_gt),
         n_pred_excluded=pred_out,
         n_gt_excluded=gt_out,
     )
