@@ -206,6 +206,29 @@ def test_resume_reproduces_the_next_step_exactly(tmp_path):
         torch.testing.assert_close(sb[k], sa[k], rtol=0, atol=1e-6, msg=k)
 
 
+def test_the_optimizer_is_fused_adamw(tmp_path):
+    """The fused AdamW makes one pass over the hash table instead of one per operation (a
+    step on a 12 x 2^19 x 2 table: 8 ms instead of 50 ms on 2 cores); the trainer must use it,
+    and with the trainer's settings it must take the same steps as the reference AdamW."""
+    trainer = Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "run")
+    assert trainer.optimizer.defaults["fused"] is True
+    settings = {
+        k: trainer.optimizer.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")
+    }
+    torch.manual_seed(0)
+    start = torch.randn(3, 1000, 2) * 1e-4
+    grads = [torch.randn_like(start) * 10.0**-k for k in range(5)]
+    tables = []
+    for fused in (True, False):
+        table = torch.nn.Parameter(start.clone())
+        opt = torch.optim.AdamW([table], fused=fused, **settings)
+        for g in grads:
+            table.grad = g.clone()
+            opt.step()
+        tables.append(table.detach())
+    torch.testing.assert_close(tables[0], tables[1], rtol=1e-5, atol=1e-7)
+
+
 def test_time_budget_stops_cleanly(tmp_path):
     run = tmp_path / "run"
     summary = Trainer(tiny_config(30), DataSpec(SCENE), run).fit(minutes=1e-5, progress=False)

@@ -166,6 +166,7 @@ class Trainer:
             weight_decay=cfg.schedule.weight_decay,
             betas=(0.9, 0.99),
             eps=1e-15,
+            **self._adam_kwargs(),
         )
         self.images = self.scene.images.to(self.device)
         self.masks = None if self.scene.masks is None else self.scene.masks.to(self.device)
