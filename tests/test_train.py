@@ -229,6 +229,20 @@ def test_the_optimizer_is_fused_adamw(tmp_path):
     torch.testing.assert_close(tables[0], tables[1], rtol=1e-5, atol=1e-7)
 
 
+def test_a_resumed_run_uses_the_fused_adamw_whatever_its_checkpoint_says(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny_config(2), DataSpec(SCENE), run).fit(progress=False)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    for group in state["optimizer"]["param_groups"]:  # as saved before the fused AdamW
+        group["fused"], group["foreach"] = None, None
+    torch.save(state, run / "checkpoint.pt")
+    resumed = Trainer(tiny_config(3), DataSpec(SCENE), run, resume=True)
+    assert all(g["fused"] is True for g in resumed.optimizer.param_groups)
+    resumed.cfg.schedule.iterations = 3  # the config is the checkpoint's
+    resumed.fit(progress=False)
+    assert read_log(run)[-1]["step"] == 3
+
+
 def test_time_budget_stops_cleanly(tmp_path):
     run = tmp_path / "run"
     summary = Trainer(tiny_config(30), DataSpec(SCENE), run).fit(minutes=1e-5, progress=False)

@@ -250,6 +250,11 @@ class Trainer:
             raise NeuralsurfError(
                 f"checkpoint {where(self.run_dir / CHECKPOINT)} does not match its config: {exc}"
             ) from None
+        # The AdamW implementation is this machine's choice, not the checkpoint's (one saved
+        # before the fused one was used, or on another device, would bring its own).
+        impl = self._adam_kwargs()
+        for group in self.optimizer.param_groups:
+            group["fused"], group["foreach"] = impl.get("fused"), impl.get("foreach")
         self.step = int(state["step"])
         if self.occupancy is not None and state.get("occupancy") is not None:
             self.occupancy.occupied = state["occupancy"].to(self.device)
