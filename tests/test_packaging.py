@@ -18,6 +18,6 @@ def test_every_non_python_file_of_the_package_is_package_data():
         for p in PACKAGE.rglob("*")
         if p.is_file() and p.suffix not in (".py", ".pyc") and "__pycache__" not in p.parts
     ]
-    assert "encoding/csrc/hashgrid_cpu.cpp" in files
+    assert "csrc/hashgrid_cpu.cpp" in files
     missing = [f for f in files if not any(fnmatch.fnmatch(f, pat) for pat in patterns)]
     assert not missing, f"not installed by `pip install .`: {missing}"

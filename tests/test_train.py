@@ -212,9 +212,7 @@ def test_the_optimizer_is_fused_adamw(tmp_path):
     and with the trainer's settings it must take the same steps as the reference AdamW."""
     trainer = Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "run")
     assert trainer.optimizer.defaults["fused"] is True
-    settings = {
-        k: trainer.optimizer.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")
-    }
+    settings = {k: trainer.optimizer.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")}
     torch.manual_seed(0)
     start = torch.randn(3, 1000, 2) * 1e-4
     grads = [torch.randn_like(start) * 10.0**-k for k in range(5)]

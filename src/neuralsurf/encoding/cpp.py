@@ -1,9 +1,6 @@
-"""The fused C++/OpenMP hash-encoding kernel, built on first use and cached.
-
-The extension is compiled with ``torch.utils.cpp_extension.load`` into PyTorch's extension
-cache (``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``), so only the first
-run pays the ~1 minute build. When no compiler is available the caller falls back to the
-pure-PyTorch reference after one warning.
+"""The fused C++/OpenMP hash-encoding kernel (``neuralsurf/csrc/hashgrid_cpu.cpp``, built on
+first use by :func:`neuralsurf.native.load_extension`); without a compiler the caller falls
+back to the pure-PyTorch reference after one warning.
 
 The kernel gives gradients with respect to the table only, which is all numerical SDF
 gradients need; points that require a gradient (analytical mode) use the reference.
@@ -11,45 +8,13 @@ gradients need; points that require a gradient (analytical mode) use the referen
 
 from __future__ import annotations
 
-import os
-import warnings
-from pathlib import Path
-
 import torch
 
-_module = None
-_failed: str | None = None
-SOURCE = Path(__file__).parent / "csrc" / "hashgrid_cpu.cpp"
+from neuralsurf.native import load_extension
+
 # Table-gradient buffers handed back by give_back_grad, one per table shape, for the next
 # backward pass to fill instead of allocating (and page-faulting in) a new table.
 _spare: dict[tuple[int, ...], torch.Tensor] = {}
-
-
-def load_extension():
-    """The compiled module, or None (after one warning) when it cannot be built."""
-    global _module, _failed
-    if _module is not None or _failed is not None:
-        return _module
-    try:
-        from torch.utils.cpp_extension import load
-
-        flags = ["-O3", "-fopenmp"]
-        _module = load(
-            name="neuralsurf_hashgrid_cpu",
-            sources=[str(SOURCE)],
-            extra_cflags=flags,
-            extra_ldflags=["-fopenmp"],
-            verbose=os.environ.get("NEURALSURF_BUILD_VERBOSE") == "1",
-        )
-    except Exception as exc:  # noqa: BLE001 - any build failure means: use the reference
-        _failed = str(exc).strip().splitlines()[-1] if str(exc).strip() else repr(exc)
-        warnings.warn(
-            f"neuralsurf: the fused CPU hash-grid kernel could not be built ({_failed}); "
-            "using the pure-PyTorch reference (slower)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    return _module
 
 
 class _HashEncodeCPU(torch.autograd.Function):

@@ -10,6 +10,7 @@ import torch
 
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
+from neuralsurf.native import flush_denormals
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
@@ -110,6 +111,8 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
             f"checkpoint {where(file)} does not match its config: {_first_problem(exc)}"
         ) from None
     model.to(dev).eval()
+    if dev.type == "cpu":
+        flush_denormals()
     return Run(
         path,
         cfg,

@@ -148,10 +148,3 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
   }
   return grad;
 }
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &hash_forward, "hash encoding forward (CPU)");
-  m.def("backward", &hash_backward, "hash encoding backward to the table (CPU)",
-        py::arg("grad_out"), py::arg("x"), py::arg("table_shape_ref"), py::arg("resolutions"),
-        py::arg("dense"), py::arg("mask"), py::arg("into") = py::none());
-}
