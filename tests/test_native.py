@@ -28,3 +28,33 @@ def test_denormals_are_flushed_in_every_intra_op_thread():
     main_only, everywhere = map(int, out.stdout.split())
     assert everywhere == 0
     assert main_only > 0  # what torch.set_flush_denormal leaves: the other thread's half
+
+
+FAULTS = """
+import resource, sys, torch
+from neuralsurf.native import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+rounds = []
+for _ in range(30):  # a step's large temporary (64 MiB), allocated, touched and freed
+    start = faults()
+    torch.empty(1 << 24).fill_(1.0)
+    rounds.append(faults() - start)
+print(*rounds)
+"""
+
+
+def test_kept_memory_serves_large_temporaries_without_page_faults():
+    """glibc maps a large block afresh each time (a 64 MiB tensor: 16k page faults); kept
+    freed memory serves the next ones from pages already mapped, once glibc has settled
+    where it places the block (a few rounds)."""
+    rounds = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, "-c", FAULTS, mode], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        rounds[mode] = [int(n) for n in out.stdout.split()]
+    pages = (1 << 24) * 4 // 4096
+    assert all(n > pages // 2 for n in rounds["default"][-10:]), rounds
+    assert sum(rounds["keep"][-10:]) < pages // 4, rounds

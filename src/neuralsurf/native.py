@@ -1,5 +1,6 @@
-"""The neuralsurf CPU extension (C++/OpenMP), built on first use and cached; and what uses
-it beyond the hash grid: flushing float32 denormals in every compute thread.
+"""The neuralsurf CPU extension (C++/OpenMP), built on first use and cached; and the
+process-wide CPU settings neuralsurf computes with (:func:`use_cpu_settings`): float32
+denormals flushed in every compute thread, freed memory kept for reuse.
 
 The extension (``csrc/``) is compiled with ``torch.utils.cpp_extension.load`` into PyTorch's
 extension cache (``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``), so only
@@ -9,6 +10,7 @@ to pure PyTorch after one warning.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import warnings
 from pathlib import Path
@@ -21,6 +23,8 @@ SOURCES = [
 ]
 _module = None
 _failed: str | None = None
+# glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
 
 
 def load_extension():
@@ -62,3 +66,26 @@ def flush_denormals() -> bool:
     if ext is not None:
         return bool(ext.flush_denormals(True))
     return torch.set_flush_denormal(True)
+
+
+def keep_freed_memory() -> bool:
+    """glibc: serve large blocks from the heap and keep up to 1 GiB of freed memory, for the
+    rest of the process. Returns whether the C library took the settings.
+
+    By default glibc maps every block over its threshold (at most 32 MiB) afresh and unmaps it
+    when freed, so each step's large temporaries page-fault in anew: on DTU at 400 px, 78k
+    faults a training step, 12 % of the CPU time in the kernel. Kept, they cost about 100 MB
+    more peak memory there (1.37 -> 1.48 GB) and the steps run 27 % faster."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, Windows)
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    return bool(mallopt(M_TRIM_THRESHOLD, 1 << 30)) and bool(mallopt(M_MMAP_MAX, 0))
+
+
+def use_cpu_settings() -> None:
+    """The process-wide settings neuralsurf computes with on a CPU: denormals flushed
+    (:func:`flush_denormals`) and freed memory kept (:func:`keep_freed_memory`)."""
+    flush_denormals()
+    keep_freed_memory()

@@ -10,7 +10,7 @@ import torch
 
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
-from neuralsurf.native import flush_denormals
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
@@ -112,7 +112,7 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
         ) from None
     model.to(dev).eval()
     if dev.type == "cpu":
-        flush_denormals()
+        use_cpu_settings()
     return Run(
         path,
         cfg,

@@ -34,7 +34,7 @@ from neuralsurf.data.scene import Scene
 from neuralsurf.encoding.hashgrid import HashGrid
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
-from neuralsurf.native import flush_denormals
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, render_rays
@@ -155,7 +155,7 @@ class Trainer:
         elif self.device.type == "cpu" and self.group.local_world > 1:
             torch.set_num_threads(max(1, threads_default() // self.group.local_world))
         if self.device.type == "cpu":
-            flush_denormals()
+            use_cpu_settings()
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         try:
