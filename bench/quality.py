@@ -26,6 +26,7 @@ import torch
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.eval.geometry import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
+from neuralsurf.train.checkpoint import CHECKPOINT
 from neuralsurf.train.run import open_run
 
 
@@ -85,23 +86,19 @@ def main() -> None:
         fit_wall = time.perf_counter() - t0
 
     gt = load_mesh(args.gt or Path(args.data) / "gt_mesh.ply")
+    measured: dict[Path, dict] = {}  # a point after the end of training is the final checkpoint
+
+    def measured_at(checkpoint: Path) -> dict:
+        if checkpoint not in measured:
+            measured[checkpoint] = measure(run_dir, checkpoint, gt, args.resolution, args.tau)
+        return measured[checkpoint]
+
     rows = []
     for m in points:
         snap = run_dir / "snapshots" / f"min{m:g}.pt"
-        rows.append(
-            {
-                "minutes": m,
-                **measure(
-                    run_dir,
-                    snap if snap.exists() else run_dir / "checkpoint.pt",
-                    gt,
-                    args.resolution,
-                    args.tau,
-                ),
-            }
-        )
+        rows.append({"minutes": m, **measured_at(snap if snap.exists() else run_dir / CHECKPOINT)})
         print(json.dumps(rows[-1]), flush=True)
-    final = measure(run_dir, run_dir / "checkpoint.pt", gt, args.resolution, args.tau)
+    final = measured_at(run_dir / CHECKPOINT)
     rows.append({"minutes": final["train_minutes"], **final})
 
     head = f"{'min':>6} {'step':>6} {'chamfer':>9} {'acc':>8} {'comp':>8} {'F':>6}"

@@ -1,9 +1,9 @@
 """Presets: named :class:`TrainConfig` objects (override any field with ``--set``).
 
 - ``neuralangelo``: the official settings (DESIGN.md section 1), for GPUs: 500k steps.
-- ``neuralangelo-fast``: our default for a 2-core CPU: 3000 steps, about 15 minutes for Spot
-  at 200 px (Chamfer 0.0026) and 30 for DTU at 400 px. Measured against 6000 steps
-  (level_steps 300) in 30 minutes: Spot 0.0021, but DTU ran only 2960 steps in 30 minutes.
+- ``neuralangelo-fast``: our default for a 2-core CPU: 3000 steps, 7.5 minutes of training for
+  Spot at 200 px (Chamfer 0.0026) and 13 for DTU at 400 px. A 6000-step schedule
+  (level_steps 300) reached step 5186 of Spot in 15 minutes: Chamfer 0.0024.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
