@@ -44,37 +44,3 @@ def test_auto_backend_uses_the_reference_when_points_need_gradients(ext):
     assert gx.requires_grad  # twice differentiable: the reference path was taken
     with pytest.raises(ValueError, match="no gradient to the points"):
         HashGrid(HashGridConfig(3, 2, 10, 4, 16, backend="cpp"))(x)
-
-
-def test_a_released_gradient_is_reused_and_refilled_exactly(ext):
-    """release_grad hands table.grad's memory to the next backward pass: the gradient lands
-    in the same memory (not a copy), every stale value is overwritten, masked levels too."""
-    cfg = HashGridConfig(levels=4, features=2, log2_table=12, min_res=4, max_res=64)
-    grid = HashGrid(cfg)
-    torch.nn.init.normal_(grid.table)
-    x = torch.rand(301, 3, generator=torch.Generator().manual_seed(0))
-    mask = torch.tensor([1.0, 1.0, 0.0, 0.0])
-    grid(x).square().sum().backward()
-    grid.table.grad.fill_(float("nan"))  # stale contents the next pass must not leave behind
-    kept = grid.table.grad.data_ptr()
-    grid.release_grad()
-    assert grid.table.grad is None
-    out = grid(x, mask)
-    out.square().sum().backward()
-    assert grid.table.grad.data_ptr() == kept
-    (expected,) = torch.autograd.grad(
-        hash_encode(x, grid.table, grid.resolutions, grid.dense, mask).square().sum(), grid.table
-    )
-    torch.testing.assert_close(grid.table.grad, expected, rtol=1e-5, atol=1e-5)
-    assert torch.all(grid.table.grad[2:] == 0)
-
-
-def test_the_reference_backend_keeps_no_released_gradient(ext):
-    grid = HashGrid(HashGridConfig(3, 2, 10, 4, 16, backend="torch"))
-    grid(torch.rand(9, 3)).sum().backward()
-    grid.release_grad()
-    grid(torch.rand(9, 3)).sum().backward()
-    assert grid.table.grad is not None
-    from neuralsurf.encoding import cpp
-
-    assert tuple(grid.table.shape) not in cpp._spare

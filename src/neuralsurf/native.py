@@ -73,9 +73,11 @@ def keep_freed_memory() -> bool:
     rest of the process. Returns whether the C library took the settings.
 
     By default glibc maps every block over its threshold (at most 32 MiB) afresh and unmaps it
-    when freed, so each step's large temporaries page-fault in anew: on DTU at 400 px, 78k
-    faults a training step, 12 % of the CPU time in the kernel. Kept, they cost about 100 MB
-    more peak memory there (1.37 -> 1.48 GB) and the steps run 27 % faster."""
+    when freed, so each step's large temporaries page-fault in anew (the hash table's gradient
+    among them: 12 x 2^19 x 2 floats, 11 ms of faults where zeroing mapped memory takes 1 ms).
+    On DTU at 400 px that was 78k faults a training step, 12 % of the CPU time in the kernel.
+    Kept, they cost about 100 MB more peak memory there (1.37 -> 1.48 GB) and the steps run
+    27 % faster."""
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # not glibc (macOS, Windows)

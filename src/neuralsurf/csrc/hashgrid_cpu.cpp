@@ -104,26 +104,13 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
   return out;
 }
 
-// `into`, when given, is a table-sized float32 buffer to reuse for the result: zeroing memory
-// that is already mapped is ~10x cheaper than a fresh allocation's page faults (50 MB: 1 ms
-// against 11 ms on 2 cores).
 torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tensor table_shape_ref,
-                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor mask,
-                            c10::optional<torch::Tensor> into) {
+                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor mask) {
   grad_out = grad_out.contiguous().to(torch::kFloat32);
   x = x.contiguous();
   const int64_t n = x.size(0), levels = table_shape_ref.size(0), tsize = table_shape_ref.size(1),
                 feats = table_shape_ref.size(2);
-  torch::Tensor grad;
-  if (into.has_value()) {
-    grad = *into;
-    TORCH_CHECK(grad.dtype() == torch::kFloat32 && grad.is_contiguous() &&
-                    grad.sizes() == table_shape_ref.sizes(),
-                "hash_backward: the reused buffer must be a contiguous float32 table");
-    grad.zero_();
-  } else {
-    grad = torch::zeros({levels, tsize, feats}, x.options());
-  }
+  auto grad = torch::zeros({levels, tsize, feats}, x.options());
   const float* xp = x.data_ptr<float>();
   const float* gp = grad_out.data_ptr<float>();
   float* gt = grad.data_ptr<float>();

@@ -20,7 +20,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from neuralsurf.encoding.cpp import give_back_grad, hash_encode_cpu, load_extension
+from neuralsurf.encoding.cpp import hash_encode_cpu, load_extension
 from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
 
 PRIMES = (1, 2654435761, 805459861)
@@ -124,17 +124,6 @@ class HashGrid(nn.Module):
     @property
     def out_dim(self) -> int:
         return self.cfg.levels * self.cfg.features
-
-    def release_grad(self) -> None:
-        """``table.grad = None`` before the next backward pass; where the fused CPU kernel
-        computes it, its memory is kept for that pass to reuse (see give_back_grad)."""
-        if (
-            self.table.device.type == "cpu"
-            and self.cfg.backend in ("cpp", "auto")
-            and load_extension() is not None
-        ):
-            give_back_grad(self.table)
-        self.table.grad = None
 
     def forward(self, x: torch.Tensor, level_mask: torch.Tensor | None = None) -> torch.Tensor:
         args = (x, self.table, self.resolutions, self.dense, level_mask)

@@ -31,7 +31,6 @@ from neuralsurf import distributed
 from neuralsurf.atomic import atomic_write_bytes, problem
 from neuralsurf.data.load import load_scene
 from neuralsurf.data.scene import Scene
-from neuralsurf.encoding.hashgrid import HashGrid
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.native import use_cpu_settings
@@ -362,9 +361,6 @@ class Trainer:
         if cfg.schedule.mask_weight > 0 and self.masks is not None:
             l_mask = losses.mask_bce(out.opacity, self.masks[idx_d, rows_d, cols_d])
             loss = loss + cfg.schedule.mask_weight * l_mask
-        for grid in self.model.modules():
-            if isinstance(grid, HashGrid):
-                grid.release_grad()  # its memory is reused by the backward pass
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         fault = self._non_finite(loss)
