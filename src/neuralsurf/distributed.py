@@ -81,6 +81,11 @@ def from_env(device: str) -> Group:
     )
 
 
-def shutdown() -> None:
+def shutdown(together: bool = False) -> None:
+    """Leave the process group; with ``together``, once every process has got here (a process
+    tearing down gloo while another still uses it can abort it at exit: "terminate called
+    without an active exception"). Not after an error: the others may never arrive."""
     if dist.is_initialized():
+        if together:
+            dist.barrier()
         dist.destroy_process_group()

@@ -86,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         return launch(args.nproc, args.argv)
     try:
-        return _fit(args)
-    finally:
+        code = _fit(args)
+    except BaseException:
         distributed.shutdown()
+        raise
+    distributed.shutdown(together=True)
+    return code
 
 
 def _fit(args: argparse.Namespace) -> int:
