@@ -163,13 +163,14 @@ class Trainer:
             self.val_scene = None
         self.background = use_background(cfg, self.scene)
         self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
+        self._adam_impl = self._adam_kwargs()  # probed once: resume and roll-back reuse it
         self.optimizer = torch.optim.AdamW(
             self.model.parameters(),
             lr=cfg.schedule.lr,
             weight_decay=cfg.schedule.weight_decay,
             betas=(0.9, 0.99),
             eps=1e-15,
-            **self._adam_kwargs(),
+            **self._adam_impl,
         )
         self.images = self.scene.images.to(self.device)
         self.masks = None if self.scene.masks is None else self.scene.masks.to(self.device)
@@ -254,9 +255,9 @@ class Trainer:
             ) from None
         # The AdamW implementation is this machine's choice, not the checkpoint's (one saved
         # before the fused one was used, or on another device, would bring its own).
-        impl = self._adam_kwargs()
         for group in self.optimizer.param_groups:
-            group["fused"], group["foreach"] = impl.get("fused"), impl.get("foreach")
+            group["fused"] = self._adam_impl.get("fused")
+            group["foreach"] = self._adam_impl.get("foreach")
         self.step = int(state["step"])
         if self.occupancy is not None and state.get("occupancy") is not None:
             self.occupancy.occupied = state["occupancy"].to(self.device)
