@@ -21,6 +21,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -462,8 +463,19 @@ class Trainer:
                 kept.append(line)
         atomic_write_text(log, "".join(f"{line}\n" for line in kept))
 
-    def fit(self, minutes: float | None = None, progress: bool = True) -> dict:
-        """Train until the configured iterations or the time budget; returns a summary."""
+    def fit(
+        self,
+        minutes: float | None = None,
+        progress: bool = True,
+        between_steps: Sequence[Callable[[Trainer, dict], None]] = (),
+    ) -> dict:
+        """Train until the configured iterations or the time budget; returns a summary.
+
+        ``between_steps``: called on the main process after every step with the trainer and
+        the step's metrics (``{}`` on steps that were not logged), while no step runs: a
+        viewer may read the model, save a checkpoint or hold training there. Time spent in
+        them does not count towards the budget.
+        """
         cfg, main = self.cfg, self.group.main
         writer = log_file = None
         if main:
@@ -579,6 +591,9 @@ class Trainer:
                         it_s=f"{metrics['it_per_s']:.2f}",
                     )
                     last = metrics
+                if main:
+                    for hook in between_steps:
+                        hook(self, metrics if "step" in metrics else {})
                 if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                     self.save()
                 if main and cfg.val_every and self.step % cfg.val_every == 0:
