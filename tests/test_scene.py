@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -257,6 +258,65 @@ def test_neus_user_sphere_overrides_scale_mat(write_neus):
     scene = load_scene(root, split="all", center=(0.5, 0.0, 0.0), radius=2.0)
     assert scene.normalization.rule == "user"
     np.testing.assert_allclose(scene.to_world.numpy(), scale_matrix((0.5, 0, 0), 2.0), atol=1e-6)
+
+
+def test_neus_pairs_images_with_cameras_by_file_number(write_neus):
+    """A view removed from a NeuS capture (image and mask) leaves every other view with its
+    own world_mat: pairing is by the number in the file name, not by position."""
+    rig = make_rig(n=6, K=NEUS_K)
+    root = write_neus(rig, scale_matrix((0, 0, 0), 1.0))
+    (root / "image" / "000002.png").unlink()
+    (root / "mask" / "002.png").unlink()
+    (root / "image" / ".000003.png").write_bytes(b"macOS resource fork")  # hidden: ignored
+    cap = load_capture(root)
+    assert cap.names == ["000000.png", "000001.png", "000003.png", "000004.png", "000005.png"]
+    np.testing.assert_allclose(cap.c2w, rig.c2w[[0, 1, 3, 4, 5]], atol=1e-5)
+    assert [p.name for p in cap.mask_paths] == [
+        "000.png",
+        "001.png",
+        "003.png",
+        "004.png",
+        "005.png",
+    ]
+    assert any("world_mat_2" in note for note in cap.notes)
+
+
+@pytest.mark.parametrize(
+    "change, fragments",
+    [
+        (lambda root: (root / "mask" / "003.png").unlink(), ("mask", "'000003.png'", "view 3")),
+        (
+            lambda root: shutil.copy(root / "image" / "000003.png", root / "image" / "0003.png"),
+            ("'000003.png'", "'0003.png'", "image 3"),
+        ),
+        (
+            lambda root: (root / "image" / "000001.png").rename(root / "image" / "front.png"),
+            ("front.png", "view number"),
+        ),
+        (
+            lambda root: (root / "image" / "000001.png").rename(root / "image" / "000009.png"),
+            ("world_mat_9", "000009.png"),
+        ),
+        (
+            lambda root: (root / "image" / "000001.png").unlink(),
+            ("mask", "'001.png'", "no image"),
+        ),
+    ],
+    ids=[
+        "missing mask",
+        "repeated number",
+        "unnumbered image",
+        "image without camera",
+        "mask without image",
+    ],
+)
+def test_neus_refuses_images_and_cameras_that_do_not_correspond(write_neus, change, fragments):
+    root = write_neus(make_rig(n=5, K=NEUS_K), scale_matrix((0, 0, 0), 1.0))
+    change(root)
+    with pytest.raises(NeuralsurfError) as err:
+        load_capture(root)
+    for fragment in fragments:
+        assert fragment in str(err.value), (fragment, str(err.value))
 
 
 # --- rays ---------------------------------------------------------------------------------

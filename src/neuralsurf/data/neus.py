@@ -7,6 +7,7 @@ frame and ``scale_mat_i`` maps the unit sphere onto the region of interest
 
 from __future__ import annotations
 
+import re
 import zipfile
 import zlib
 from pathlib import Path
@@ -65,7 +66,30 @@ def _similarity(m, label: str) -> np.ndarray:
 
 
 def _list_images(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in SUFFIXES)
+    """Image files of a folder, without hidden ones (``.DS_Store``, macOS ``._000.png``)."""
+    return sorted(
+        p for p in folder.iterdir() if p.suffix.lower() in SUFFIXES and not p.name.startswith(".")
+    )
+
+
+def _numbered(paths: list[Path], folder: Path, what: str) -> dict[int, Path]:
+    """``{view number: file}`` from the last run of digits of each file name (``000012.png``
+    is view 12, as the format means it): the files must be numbered, each number once."""
+    out: dict[int, Path] = {}
+    for p in paths:
+        digits = re.findall(r"\d+", p.stem)
+        if not digits:
+            raise NeuralsurfError(
+                f"{where(p)}: {what} file names must carry the view number (e.g. 000012.png) "
+                "to be paired with world_mat_12"
+            )
+        i = int(digits[-1])
+        if i in out:
+            raise NeuralsurfError(
+                f"{where(folder)}: '{out[i].name}' and '{p.name}' are both {what} {i}"
+            )
+        out[i] = p
+    return out
 
 
 def load(path: Path) -> Capture:
@@ -82,27 +106,49 @@ def load(path: Path) -> Capture:
         cams = dict(np.load(cam_file))
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise NeuralsurfError(f"cannot read {where(cam_file)}: {exc}") from None
-    n = len(images)
-    missing = [i for i in range(n) if f"world_mat_{i}" not in cams]
-    if missing:
+    by_number = _numbered(images, image_dir, "image")
+    numbers = sorted(by_number)
+    cameras = {int(k[len("world_mat_") :]) for k in cams if re.fullmatch(r"world_mat_\d+", k)}
+    without = [i for i in numbers if i not in cameras]
+    if without:
         raise NeuralsurfError(
-            f"{where(cam_file)}: no 'world_mat_{missing[0]}' for image "
-            f"'{images[missing[0]].name}' ({n} images, {n - len(missing)} cameras)"
+            f"{where(cam_file)}: no 'world_mat_{without[0]}' for image "
+            f"'{by_number[without[0]].name}' ({len(numbers)} images, {len(cameras)} cameras; "
+            "images are paired with cameras by the number in their file name)"
         )
+    notes = []
+    unused = sorted(cameras - set(numbers))
+    if unused:
+        notes.append(
+            f"{len(unused)} camera(s) of {cam_file.name} have no image and are not used "
+            f"(world_mat_{unused[0]}{', ...' if len(unused) > 1 else ''})"
+        )
+    images = [by_number[i] for i in numbers]
+    n = len(images)
     mask_paths = None
     mask_dir = path / "mask"
     if mask_dir.is_dir():
-        mask_paths = _list_images(mask_dir)
-        if len(mask_paths) < n:
+        masks = _numbered(_list_images(mask_dir), mask_dir, "mask")
+        lacking = [i for i in numbers if i not in masks]
+        if lacking:
             raise NeuralsurfError(
-                f"{where(mask_dir)}: {len(mask_paths)} masks for {n} images in {where(image_dir)}"
+                f"{where(mask_dir)}: no mask for image '{by_number[lacking[0]].name}' "
+                f"(view {lacking[0]}; {len(masks)} masks for {n} images)"
             )
-    first = read_image(images[0], f"view 0 of {cam_file.name}")
+        extra = sorted(set(masks) - set(numbers))
+        if extra:
+            raise NeuralsurfError(
+                f"{where(mask_dir)}: mask '{masks[extra[0]].name}' (view {extra[0]}) has no "
+                f"image in {where(image_dir)}"
+            )
+        mask_paths = [masks[i] for i in numbers]
+    first = read_image(images[0], f"view {numbers[0]} of {cam_file.name}")
     height, width = first.shape[:2]
 
-    scale_mat = cams.get("scale_mat_0")
+    # Every view of a NeuS capture carries the same scale matrix; take the first view's.
+    scale_key = next((k for k in (f"scale_mat_{numbers[0]}", "scale_mat_0") if k in cams), None)
     Ks, c2ws = [], []
-    for i in range(n):
+    for i in numbers:
         try:
             world = np.asarray(cams[f"world_mat_{i}"], np.float64)
         except (TypeError, ValueError):
@@ -119,9 +165,9 @@ def load(path: Path) -> Capture:
         Ks.append(K)
         c2ws.append(c2w)
     region = None
-    if scale_mat is not None:
-        scale_mat = _similarity(scale_mat, f"{where(cam_file)}: 'scale_mat_0'")
-        region = Normalization("format", scale_mat, f"scale_mat_0 of {cam_file.name}")
+    if scale_key is not None:
+        scale_mat = _similarity(cams[scale_key], f"{where(cam_file)}: '{scale_key}'")
+        region = Normalization("format", scale_mat, f"{scale_key} of {cam_file.name}")
     return Capture(
         format="neus",
         root=path,
@@ -134,5 +180,6 @@ def load(path: Path) -> Capture:
         height=height,
         mask_paths=mask_paths,
         region=region,
-        frame_labels=[f"view {i} of {cam_file.name}" for i in range(n)],
+        frame_labels=[f"view {i} of {cam_file.name}" for i in numbers],
+        notes=notes,
     )
