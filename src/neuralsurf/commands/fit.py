@@ -11,14 +11,26 @@ from pathlib import Path
 from neuralsurf import distributed
 from neuralsurf.atomic import check_writable
 from neuralsurf.commands.info import add_scene_options
-from neuralsurf.commands.mesh import run_mesh
-from neuralsurf.errors import NeuralsurfError
+from neuralsurf.commands.mesh import (
+    NoSurfaceError,
+    check_mesh_options,
+    run_mesh,
+    write_textured,
+)
+from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import save_mesh
 from neuralsurf.report import write_report
 from neuralsurf.train.config import apply_overrides
 from neuralsurf.train.presets import PRESETS, preset
 from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.viewer.options import (
+    add_viewer_options,
+    check_viewer_options,
+    start_training_viewer,
+    stop_training_viewer,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -53,6 +65,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(see RUN/config.json for the names)",
     )
     p.add_argument("--no-mesh", action="store_true", help="do not write RUN/mesh.ply at the end")
+    p.add_argument(
+        "--texture",
+        action="store_true",
+        help="also write RUN/mesh.glb: the mesh decimated to --target-faces with a UV texture "
+        "baked from the colour network (see 'neuralsurf mesh --help')",
+    )
+    p.add_argument(
+        "--target-faces",
+        type=int,
+        default=100_000,
+        metavar="N",
+        help="faces of the textured mesh (default 100000; fewer when the mesh has fewer)",
+    )
+    p.add_argument(
+        "--texture-size", type=int, default=2048, help="texture side, a power of two (2048)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--nproc",
@@ -61,6 +89,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train with this many processes on this machine (one per GPU, or CPU processes "
         "with gloo): runs 'torchrun --standalone --nproc_per_node N -m neuralsurf fit ...'",
     )
+    p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="watch training in a web viewer (viser; prints its URL): curves, the render "
+        "updating, pause/resume, save a checkpoint, extract the mesh; it takes at most about "
+        "5%% of the training time",
+    )
+    p.add_argument(
+        "--paused",
+        action="store_true",
+        help="with --viewer: hold training after its first step until Resume is pressed",
+    )
+    add_viewer_options(p)
     add_scene_options(p)
     p.set_defaults(func=run)
 
@@ -83,6 +124,7 @@ def launch(nproc: int, argv: list[str]) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.nproc < 1 or args.nproc > 1024:
         raise NeuralsurfError(f"--nproc must be between 1 and 1024, got {args.nproc}")
+    check_viewer_options(args)
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         return launch(args.nproc, args.argv)
     try:
@@ -94,20 +136,53 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
+# Options a resumed run takes from its checkpoint: given with --resume they would be ignored.
+RUN_OPTIONS = (
+    "--set",
+    "--device",
+    "--preset",
+    "--downscale",
+    "--format",
+    "--center",
+    "--radius",
+    "--holdout-every",
+)
+
+
+def _given(argv: list[str], option: str) -> bool:
+    return any(a == option or a.startswith(option + "=") for a in argv)
+
+
 def _fit(args: argparse.Namespace) -> int:
     run_dir = Path(args.output)
-    if args.minutes is not None and args.minutes <= 0:
-        raise NeuralsurfError(f"--minutes must be positive, got {args.minutes}")
+    if args.minutes is not None and not 0 < args.minutes < 1e6:
+        raise NeuralsurfError(f"--minutes must be positive and finite, got {args.minutes}")
     if args.iterations is not None and args.iterations <= 0:
         raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
     check_writable(run_dir)
+    if args.texture:
+        check_mesh_options(run_dir / "mesh.glb", True, args.texture_size, args.target_faces)
     if args.resume:
-        if args.set or args.device:
+        ignored = [o for o in RUN_OPTIONS if _given(args.argv, o)]
+        if ignored:
             raise NeuralsurfError(
-                "--resume continues a run with its own settings: --set and --device cannot be "
+                f"--resume continues a run with its own settings: {ignored[0]} cannot be "
                 "combined with it (only --iterations and --minutes can)"
             )
-        trainer = Trainer(preset(args.preset), DataSpec(args.data or ""), run_dir, resume=True)
+    if os.environ.get("RANK", "0") != "0":
+        return _train(args, run_dir)  # rank 0 holds the run folder's lock for all processes
+    with folder_lock(run_dir, "fit"):
+        return _train(args, run_dir)
+
+
+def _train(args: argparse.Namespace, run_dir: Path) -> int:
+    if args.resume:
+        trainer = Trainer(preset(args.preset), DataSpec(""), run_dir, resume=True)
+        if args.data and DataSpec(args.data).path != trainer.data.path:
+            raise NeuralsurfError(
+                f"--resume continues run {where(run_dir)} on its own capture "
+                f"'{trainer.data.path}', not '{args.data}': leave DATA out"
+            )
         if args.iterations is not None:
             trainer.cfg.schedule.iterations = args.iterations
     else:
@@ -127,7 +202,16 @@ def _fit(args: argparse.Namespace) -> int:
             args.radius,
         )
         trainer = Trainer(cfg, data, run_dir)
-    summary = trainer.fit(minutes=args.minutes, progress=not args.quiet)
+    watch = start_training_viewer(trainer, args) if args.viewer else None
+    try:
+        summary = trainer.fit(
+            minutes=args.minutes,
+            progress=not args.quiet,
+            between_steps=[watch.between_steps] if watch else [],
+        )
+    finally:
+        if watch is not None:
+            stop_training_viewer(watch)
     main = trainer.group.main
     last = summary["last"]
     if main:
@@ -147,21 +231,34 @@ def _fit(args: argparse.Namespace) -> int:
     if not args.no_mesh and trainer.cfg.mesh_resolution > 0:
         trainer.group.barrier()  # rank 0 has written the final checkpoint
         r = open_run(run_dir, str(trainer.device))
-        mesh = run_mesh(
-            r,
-            trainer.cfg.mesh_resolution,
-            trainer.cfg.mesh_block,
-            colors=True,
-            keep_largest=False,
-            progress=not args.quiet and main,
-            group=trainer.group,
-        )
+        try:
+            mesh = run_mesh(
+                r,
+                trainer.cfg.mesh_resolution,
+                trainer.cfg.mesh_block,
+                colors=True,
+                keep_largest=False,
+                progress=not args.quiet and main,
+                group=trainer.group,
+            )
+        except NoSurfaceError as exc:
+            if main:
+                write_report(run_dir)
+            raise NeuralsurfError(
+                f"{exc}; the trained run is kept (look at {where(run_dir / 'val')}): check the "
+                f"bounding sphere with 'neuralsurf info {trainer.data.path}' (for your own "
+                "photos, the preview.png of 'neuralsurf process') or set it with --center and "
+                f"--radius, or train on with 'neuralsurf fit --resume -o {run_dir} "
+                "--iterations N'"
+            ) from None
         if mesh is not None:
             save_mesh(mesh, run_dir / "mesh.ply")
             print(
                 f"wrote {run_dir / 'mesh.ply'}: {len(mesh.vertices)} vertices, "
                 f"{len(mesh.faces)} faces"
             )
+            if args.texture:
+                write_textured(r, mesh, args.target_faces, args.texture_size, not args.quiet)
     if main:
         print(f"report: {write_report(run_dir)}")
     return 0

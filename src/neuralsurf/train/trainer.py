@@ -13,6 +13,7 @@ step's rays and rank 0 alone writes files (:mod:`neuralsurf.distributed`).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -20,8 +21,8 @@ import random
 import signal
 import sys
 import time
-from dataclasses import dataclass
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,7 @@ from neuralsurf.train.checkpoint import (
 )
 from neuralsurf.train.config import TrainConfig, from_dict, save_json, to_dict
 from neuralsurf.train.schedules import StepValues, growth_of, step_values
+from neuralsurf.train.watch import SurfaceWatch
 
 
 @dataclass
@@ -59,6 +61,12 @@ class DataSpec:
     center: tuple[float, float, float] | None = None
     radius: float | None = None
 
+    def __post_init__(self) -> None:
+        # Absolute, so that a run resumed (or meshed, rendered) from another working folder
+        # reads the same capture, not whatever lies at the same relative path there.
+        if not self.path.startswith("synthetic:") and self.path:
+            self.path = str(Path(self.path).expanduser().absolute())
+
     def load(self, split: str, downscale: int) -> Scene:
         return load_scene(
             self.path,
@@ -69,6 +77,16 @@ class DataSpec:
             center=self.center,
             radius=self.radius,
         )
+
+
+def fingerprint(scene: Scene) -> str:
+    """A hash of what a run learns from: image names, size, cameras and the normalised frame.
+    A resumed run refuses a capture whose fingerprint changed."""
+    h = hashlib.sha256()
+    h.update(json.dumps([scene.image_names, scene.width, scene.height]).encode())
+    for t in (scene.K, scene.c2w, scene.to_world):
+        h.update(np.round(t.double().numpy(), 6).tobytes())
+    return h.hexdigest()[:16]
 
 
 def pick_device(name: str, index: int = 0) -> torch.device:
@@ -137,7 +155,7 @@ class Trainer:
             state = load_checkpoint(ckpt_path)
             cfg = from_dict(TrainConfig, state["config"])
             data = DataSpec(**state["data"])
-        elif ckpt_path.exists():
+        elif ckpt_path.exists() and _trained_steps(ckpt_path) > 0:
             raise NeuralsurfError(
                 f"{where(run_dir)} already holds a run: pass --resume to continue it, "
                 "or choose another --output"
@@ -162,6 +180,14 @@ class Trainer:
             self.val_scene = data.load("test", cfg.downscale)
         except NeuralsurfError:
             self.val_scene = None
+        check_fits(cfg, self.val_scene or self.scene)
+        self.fingerprint = fingerprint(self.scene)
+        if state is not None and state.get("fingerprint") not in (None, self.fingerprint):
+            raise NeuralsurfError(
+                f"the capture at {where(data.path)} is not the one run {where(run_dir)} was "
+                "trained on (its images, sizes or cameras differ): restore it, or start a new "
+                "run"
+            )
         self.background = use_background(cfg, self.scene)
         self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
         self._adam_impl = self._adam_kwargs()  # probed once: resume and roll-back reuse it
@@ -229,6 +255,7 @@ class Trainer:
             "world": self.group.world,
             "config": to_dict(self.cfg),
             "data": to_dict(self.data),
+            "fingerprint": self.fingerprint,
             "scene": {
                 "n_images": len(self.scene),
                 "background": self.background,
@@ -323,8 +350,12 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         state = field_state(self.model, cfg, values)
-        if self.occupancy is not None and self.step % cfg.sampling.occupancy_every == 0:
-            self.occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
+        occupancy = self.occupancy if self.step >= cfg.sampling.occupancy_warmup else None
+        if occupancy is not None and (
+            self.step == cfg.sampling.occupancy_warmup
+            or self.step % cfg.sampling.occupancy_every == 0
+        ):
+            occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
         idx, pixels, rows, keys = self.sample_batch()
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
@@ -343,8 +374,9 @@ class Trainer:
             image_index=idx_d if cfg.model.color.appearance_dim > 0 else None,
             perturb=True,
             laplacian=values.curvature_weight > 0,
-            occupancy=self.occupancy,
+            occupancy=occupancy,
             ray_keys=keys.to(self.device),
+            explore=cfg.sampling.occupancy_explore,
         )
         # Per-sample means are over the samples of all processes: DDP averages the
         # processes' gradients, so each divides its sum by (all samples / processes).
@@ -384,7 +416,7 @@ class Trainer:
             "eps": values.eps,
             "curvature_weight": values.curvature_weight,
             "cos_anneal": values.cos_anneal,
-            "occupancy": 1.0 if self.occupancy is None else self.occupancy.fraction(),
+            "occupancy": 1.0 if occupancy is None else occupancy.fraction(),
             "sampled_rays": float(out.ray_index.numel()),
             "fault": float(fault),
         }
@@ -397,6 +429,10 @@ class Trainer:
         return self.group.sum([float(bad)], self.device)[0] > 0
 
     # -- validation ------------------------------------------------------------------------
+    def _sdf_now(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        mask = self.current_state().level_mask
+        return lambda x: self.model.sdf.sdf(x, mask)
+
     def current_state(self) -> FieldState:
         values = step_values(self.cfg.schedule, self.step, self.resolutions, self.growth)
         return field_state(self.model, self.cfg, values)
@@ -482,7 +518,8 @@ class Trainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self._clean_leftovers()
             atomic_write_text(self.run_dir / "config.json", save_json(cfg))
-            atomic_write_text(self.run_dir / "data.json", json.dumps(to_dict(self.data), indent=2))
+            data = {**to_dict(self.data), "fingerprint": self.fingerprint}
+            atomic_write_text(self.run_dir / "data.json", json.dumps(data, indent=2))
             if not (self.run_dir / CHECKPOINT).exists():
                 self.save()  # something to roll back to, and to resume from after a crash
             from torch.utils.tensorboard import SummaryWriter
@@ -517,6 +554,7 @@ class Trainer:
                 path = where(self.run_dir / "log.jsonl")
                 raise NeuralsurfError(f"cannot write {path}: {problem(exc)}") from None
 
+        watch = SurfaceWatch(still_after=max(500, cfg.schedule.iterations // 5))
         reason = "completed"
         finished = False
         last = {}
@@ -573,6 +611,11 @@ class Trainer:
                     bar.update(1)
                     continue
                 faults = 0
+                if main:
+                    warning = watch.check(self.step, self._sdf_now(), self.device)
+                    if warning:
+                        log({"step": self.step, "warning": warning})
+                        tqdm.write(f"warning: {warning}", file=sys.stderr)
                 if self.step % cfg.log_every == 0 or self.step == 1:
                     now = time.perf_counter()
                     metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
@@ -622,6 +665,26 @@ class Trainer:
             "last": last,
             "interrupted": self._stop_signal is not None,
         }
+
+
+def check_fits(cfg: TrainConfig, scene: Scene) -> None:
+    """Settings that depend on the capture, checked before anything is written."""
+    w, h = scene.width // cfg.val_downscale, scene.height // cfg.val_downscale
+    if cfg.val_every > 0 and (w < 1 or h < 1):
+        raise NeuralsurfError(
+            f"setting 'val_downscale'={cfg.val_downscale} leaves nothing of the "
+            f"{scene.width}x{scene.height} validation view (at most "
+            f"{min(scene.width, scene.height)})"
+        )
+
+
+def _trained_steps(path: Path) -> int:
+    """Steps a run folder's checkpoint has trained (0 for a run refused or killed before its
+    first step, which a new ``fit`` may replace)."""
+    try:
+        return int(load_checkpoint(path).get("step", 1))
+    except NeuralsurfError:
+        return 1  # unreadable: never replace what we cannot read
 
 
 def threads_default() -> int:
