@@ -31,7 +31,7 @@ from neuralsurf.process.align import (
     umeyama,
 )
 from neuralsurf.process.frames import frame_selector, read_folder, read_video
-from neuralsurf.process.pipeline import check_output, match_masks
+from neuralsurf.process.pipeline import MARKER, check_output, match_masks
 from neuralsurf.process.preview import outline_points, write_preview
 from neuralsurf.process.sphere import Views, choose_sphere
 
@@ -172,6 +172,9 @@ def test_existing_output_needs_overwrite(tmp_path):
     with pytest.raises(NeuralsurfError, match="not empty.*--overwrite"):
         process(tmp_path / "nothing", data)
     assert (data / "keep.txt").read_text() == "mine"
+    with pytest.raises(NeuralsurfError, match="not one"):  # not a capture process wrote
+        check_output(data, overwrite=True)
+    (data / MARKER).write_text("")
     check_output(data, overwrite=True)
     (tmp_path / "file").write_text("")
     with pytest.raises(NeuralsurfError, match="not a folder"):

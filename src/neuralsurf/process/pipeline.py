@@ -38,6 +38,7 @@ from neuralsurf.data.cameras import opengl_to_opencv
 from neuralsurf.data.images import read_mask
 from neuralsurf.data.normalize import Normalization
 from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.lock import folder_lock
 from neuralsurf.process import frames as frames_io
 from neuralsurf.process import sfm
 from neuralsurf.process.preview import write_preview
@@ -117,15 +118,72 @@ def _bar(total: int, desc: str, enabled: bool) -> tqdm:
     return tqdm(total=total, desc=f"      {desc}", unit="image", disable=not enabled, leave=False)
 
 
-def check_output(output: Path, overwrite: bool) -> None:
-    """Fail before any work when ``output`` cannot become the capture folder."""
+MARKER = ".neuralsurf-capture"
+"""File ``process`` writes into every capture folder it makes: ``--overwrite`` replaces only a
+folder that has it, never one of the user's own."""
+
+
+def _inside(a: Path, b: Path) -> bool:
+    """Whether ``a`` is ``b`` or lies inside it (both resolved)."""
+    return a == b or b in a.parents
+
+
+def check_output(
+    output: Path, overwrite: bool, source: Path | None = None, masks: Path | None = None
+) -> None:
+    """Fail before any work when ``output`` cannot become the capture folder: it must never be,
+    contain or lie inside the input (photos, video or masks), and ``--overwrite`` replaces
+    only a capture folder that ``process`` wrote itself."""
+    out = output.resolve()
+    for flag, given in (("the input", source), ("--masks", masks)):
+        if given is None:
+            continue
+        inp = given.resolve()
+        if _inside(out, inp) or _inside(inp, out):
+            relation = "is" if out == inp else "lies inside" if _inside(out, inp) else "contains"
+            raise NeuralsurfError(
+                f"--output {where(output)} {relation} {flag} {where(given)}: the capture "
+                "must be written to a folder of its own, apart from the photos"
+            )
     if output.exists() and not output.is_dir():
         raise NeuralsurfError(f"--output {where(output)} exists and is not a folder")
-    if output.is_dir() and any(output.iterdir()) and not overwrite:
-        raise NeuralsurfError(
-            f"--output {where(output)} exists and is not empty; choose another folder or "
-            "pass --overwrite to replace it"
-        )
+    if output.is_dir() and any(output.iterdir()):
+        if not overwrite:
+            raise NeuralsurfError(
+                f"--output {where(output)} exists and is not empty; choose another folder or "
+                "pass --overwrite to replace it"
+            )
+        if not (output / MARKER).is_file():
+            raise NeuralsurfError(
+                f"--overwrite replaces only a capture folder written by 'neuralsurf process', "
+                f"and {where(output)} is not one (it has no {MARKER} file): remove it yourself "
+                "or choose another folder"
+            )
+
+
+def clean_leftovers(output: Path) -> None:
+    """Remove what an earlier run into ``output`` left when it was killed: its hidden
+    ``.DATA.partial-*`` folder (its process is gone), and a ``.DATA.old-*`` folder of a replaced
+    capture (put back if the kill came before the new one took its place)."""
+    for partial in output.parent.glob(f".{output.name}.partial-*"):
+        pid = partial.name.removeprefix(f".{output.name}.partial-").split("-")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(partial, ignore_errors=True)
+    for trash in output.parent.glob(f".{output.name}.old-*"):
+        kept = trash / output.name
+        if not output.exists() and kept.is_dir():
+            os.replace(kept, output)
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _replace_dir(partial: Path, output: Path) -> None:
@@ -282,18 +340,23 @@ def process(
     """Run the whole pipeline (module docstring) from ``source`` into the folder ``output``."""
     options = options or ProcessOptions()
     source, output = Path(source), Path(output).absolute()
-    check_output(output, options.overwrite)
+    check_output(output, options.overwrite, source, options.masks)
     output.parent.mkdir(parents=True, exist_ok=True)
-    # mkdir rather than mkdtemp: the folder becomes DATA and should get the usual permissions.
-    partial = output.parent / f".{output.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
-    partial.mkdir()
-    try:
-        with sfm.colmap_log(options.verbose):
-            result = _run(source, output, partial, options, log)
-        _replace_dir(partial, output)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
+    # The lock lives beside DATA (DATA itself is replaced at the end).
+    with folder_lock(output.parent / f".{output.name}.lock", "process", scratch=True):
+        clean_leftovers(output)
+        check_output(output, options.overwrite, source, options.masks)
+        # mkdir, not mkdtemp: the folder becomes DATA and should get the usual permissions.
+        partial = output.parent / f".{output.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+        partial.mkdir()
+        try:
+            with sfm.colmap_log(options.verbose):
+                result = _run(source, output, partial, options, log)
+            atomic_write_text(partial / MARKER, "written by 'neuralsurf process'\n")
+            _replace_dir(partial, output)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
     return result
 
 
