@@ -13,23 +13,38 @@ from pathlib import Path
 import numpy as np
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
+from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
 
 METRICS_GLOB = "metrics_*.json"
 
 
-def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:
-    """Training rows and validation rows of ``log.jsonl``."""
-    train, val = [], []
+def _rows(run_dir: Path) -> list[dict]:
+    """The JSON objects of ``log.jsonl`` (a line torn by a kill is skipped: the rest of the
+    log is still good)."""
     path = run_dir / "log.jsonl"
     if not path.is_file():
-        return train, val
+        return []
+    rows = []
     for line in path.read_text().splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
-            continue  # a line torn by a kill; the rest of the log is still good
-        (val if "val_psnr" in row else train).append(row)
-    return train, val
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
+def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:
+    """Training rows and validation rows of ``log.jsonl`` (fault, roll-back and warning rows
+    are events, not points of a curve)."""
+    rows = _rows(run_dir)
+    return [r for r in rows if "loss" in r], [r for r in rows if "val_psnr" in r]
+
+
+def read_warnings(run_dir: Path) -> list[str]:
+    """The warnings training logged (``{"step", "warning"}`` rows of ``log.jsonl``)."""
+    return [str(r["warning"]) for r in _rows(run_dir) if "warning" in r]
 
 
 def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
@@ -141,12 +156,13 @@ def write_report(run_dir: Path) -> Path:
     lines += [f"- data: `{data.get('path', '?')}`", f"- preset: `{cfg.get('preset', '?')}`"]
     if last:
         lines += [
-            f"- trained {last['step']} steps in {last['elapsed_s'] / 60:.1f} min "
+            f"- trained {last['step']} steps in {last.get('elapsed_s', 0) / 60:.1f} min "
             f"({last.get('it_per_s', 0):.2f} it/s, {last.get('rays_per_s', 0):.0f} rays/s "
             "at the end)",
-            f"- final batch loss {last['loss']:.4f}, PSNR {last['psnr']:.2f} dB, "
-            f"sharpness inv_s {last['inv_s']:.0f}",
+            f"- final batch loss {last['loss']:.4f}, PSNR {last.get('psnr', float('nan')):.2f} "
+            f"dB, sharpness inv_s {last.get('inv_s', float('nan')):.0f}",
         ]
+    lines += [f"- **warning**: {w}" for w in read_warnings(run_dir)]
     if val:
         lines.append(f"- held-out view PSNR {val[-1]['val_psnr']:.2f} dB at step {val[-1]['step']}")
     lines.append("")
@@ -173,6 +189,16 @@ def write_report(run_dir: Path) -> Path:
             "|---|---|---|---|---|---|",
             f"| {mesh['file']} | {mesh['vertices']} | {mesh['faces']} | {mesh['watertight']} "
             f"| {mesh['components']} | {' x '.join(f'{v:.3g}' for v in mesh['extent'])} |",
+            "",
+        ]
+    if (run_dir / TEXTURE_PREVIEW).is_file():
+        lines += [
+            "## Textured mesh",
+            "",
+            "held-out photo | `mesh.glb` drawn from its camera (z-buffer, bilinear texture, "
+            "no lighting)",
+            "",
+            f"![textured mesh]({TEXTURE_PREVIEW})",
             "",
         ]
     for name, m in metrics.items():

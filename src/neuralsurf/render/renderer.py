@@ -36,6 +36,13 @@ class SamplingConfig:
     """Steps between occupancy-grid refreshes from the SDF."""
     occupancy_margin: float = 2.0
     """A cell is occupied when |SDF| at its centre is below this many cell diagonals."""
+    occupancy_warmup: int = 200
+    """Steps before the grid first prunes: until then the SDF is barely its initial sphere
+    and says nothing about where the surface is."""
+    occupancy_explore: float = 0.0625
+    """Fraction of each training batch's rays sampled over the whole sphere whatever the grid
+    says, so a surface the grid does not (yet) mark still gets rays and gradients: a grid
+    that pruned the foreground recovers at its next refresh instead of never."""
 
 
 @dataclass
@@ -143,6 +150,7 @@ def render_rays(
     laplacian: bool = True,
     occupancy: OccupancyGrid | None = None,
     ray_keys: torch.Tensor | None = None,
+    explore: float = 0.0,
 ) -> RenderOutput:
     """Render rays (R, 3) in the normalised frame.
 
@@ -150,7 +158,8 @@ def render_rays(
     network (a scene with a known background); image_index: (R,) for appearance codes;
     occupancy: skip empty space (rays crossing no occupied cell get no object samples);
     ray_keys: (R,) int64 keys of the rays' jitter when ``perturb`` (default: random), see
-    :mod:`neuralsurf.render.jitter`.
+    :mod:`neuralsurf.render.jitter`; explore: with ``perturb`` and an occupancy grid, this
+    fraction of the rays (chosen by their keys) is sampled over the whole sphere.
     Per-sample outputs cover only the rays that were sampled (``RenderOutput.ray_index``).
     """
     n_rays = rays_o.shape[0]
@@ -161,7 +170,13 @@ def render_rays(
     # The scenery starts where the ray leaves the unit sphere, whatever the occupancy.
     t_exit = torch.where(hit, far, torch.zeros_like(far))
     if occupancy is not None:
-        near, far, hit = occupancy.intervals(rays_o, rays_d, near, far, hit)
+        shrunk = occupancy.intervals(rays_o, rays_d, near, far, hit)
+        if keys is not None and explore > 0:
+            free = keyed_uniform(keys, 1, stream=2)[:, 0].to(rays_o.device) < explore
+            shrunk = tuple(
+                torch.where(free, a, b) for a, b in zip((near, far, hit), shrunk, strict=True)
+            )
+        near, far, hit = shrunk
         sel = hit.nonzero()[:, 0]
     else:
         sel = torch.arange(n_rays, device=rays_o.device)
