@@ -138,9 +138,12 @@ def load(path: Path) -> Capture:
     sizes: set[tuple[int, int]] = set()
     notes: list[str] = []
     region: Normalization | None = None
+    ngp_file: tuple[dict, Path] | None = None
     for split, file in files.items():
         data = _read_json(file)
         region = region or _sphere(data, file)
+        if "aabb_scale" in data and ngp_file is None:
+            ngp_file = (data, file)
         start = len(names)
         for i, frame in enumerate(data["frames"]):
             label = f"frame {i} of {file.name}"
@@ -182,6 +185,9 @@ def load(path: Path) -> Capture:
         )
     ((w, h),) = sizes
     dist = np.stack(dists)
+    c2w = np.stack(c2ws)
+    if region is None and ngp_file is not None:
+        region = _ngp_region(*ngp_file, c2w)
     return Capture(
         format="transforms",
         root=root,
@@ -189,7 +195,7 @@ def load(path: Path) -> Capture:
         names=names,
         image_paths=paths,
         K=np.stack(Ks),
-        c2w=np.stack(c2ws),
+        c2w=c2w,
         width=w,
         height=h,
         distortion=dist if np.any(dist != 0) else None,
@@ -219,3 +225,38 @@ def _sphere(data: dict, file: Path) -> Normalization | None:
     if not np.isfinite(radius) or radius <= 0:
         raise NeuralsurfError(f"{where(file)}: 'sphere_radius' must be a positive number")
     return Normalization.sphere(center, radius, "format", f"sphere_center/radius of {file.name}")
+
+
+NGP_SCALE, NGP_OFFSET = 0.33, (0.5, 0.5, 0.5)  # instant-NGP's defaults (nerf_loader.h)
+CAMERA_CLEARANCE = 0.9  # the sphere stays inside this fraction of the nearest camera's distance
+
+
+def _ngp_region(data: dict, file: Path, c2w: np.ndarray) -> Normalization:
+    """instant-NGP's region of interest, for its captures (they carry ``aabb_scale``): the
+    unit cube of NGP's frame, ``ngp = scale * world + offset`` with the axes cycled
+    (NGP x, y, z = world y, z, x). Its circumscribed sphere is the normalised frame, kept
+    clear of the cameras; beyond it lies the background (``aabb_scale`` > 1).
+
+    colmap2nerf.py centres a capture on the point its optical axes meet and scales it so the
+    cameras are 4 units away on average, so that this cube holds what the cameras look at.
+    The cameras alone (the sphere every view sees whole) give a far smaller sphere: for
+    instant-NGP's fox it lay inside the head.
+    """
+    try:
+        scale = float(data.get("scale", NGP_SCALE))
+        offset = np.asarray(data.get("offset", NGP_OFFSET), dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        scale, offset = float("nan"), np.zeros(0)
+    if not (np.isfinite(scale) and scale > 0):
+        raise NeuralsurfError(f"{where(file)}: 'scale' must be a positive number")
+    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+        raise NeuralsurfError(f"{where(file)}: 'offset' must be 3 finite numbers")
+    ngp_center = (0.5 - offset) / scale  # the cube's centre on NGP's axes, in world units
+    center = np.array([ngp_center[2], ngp_center[0], ngp_center[1]])
+    radius = 0.5 / scale * 3**0.5
+    nearest = float(np.linalg.norm(c2w[:, :3, 3] - center, axis=1).min())
+    detail = f"instant-NGP unit cube of {file.name} (scale {scale:g}): its circumscribed sphere"
+    if radius > CAMERA_CLEARANCE * nearest:
+        radius = CAMERA_CLEARANCE * nearest
+        detail += f", cut to {CAMERA_CLEARANCE:g} x the nearest camera's distance"
+    return Normalization.sphere(center, radius, "format", detail)
