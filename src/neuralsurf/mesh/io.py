@@ -1,16 +1,27 @@
-"""Reading and writing meshes: PLY (binary, own writer), OBJ and GLB (trimesh); atomic saves."""
+"""Reading and writing meshes: PLY (binary, own writer), OBJ and GLB (trimesh); atomic saves.
+
+What each format carries: PLY vertex colours; OBJ vertex colours, or a UV texture as
+``NAME.obj`` + ``NAME.mtl`` + ``NAME.png`` side by side; GLB vertex colours, or a UV texture
+embedded in the one file (an unlit material: the texture is the surface's appearance as
+photographed, its lighting included, so a viewer must not light it again).
+"""
 
 from __future__ import annotations
 
+import io
+import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
+from PIL import Image
 
 from neuralsurf.atomic import atomic_write
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.mesh.extract import Mesh
+from neuralsurf.mesh.texture import TexturedMesh
 
 SAVE_SUFFIXES = (".ply", ".obj", ".glb")
 LOAD_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
@@ -49,9 +60,97 @@ def ply_bytes(mesh: Mesh) -> bytes:
     return header.encode("ascii") + verts.tobytes() + faces.tobytes()
 
 
-def save_mesh(mesh: Mesh, path: Path | str) -> None:
-    """Save as .ply (binary, with vertex colours if present), .obj or .glb, atomically."""
+def _trimesh_textured(mesh: TexturedMesh, name: str) -> trimesh.Trimesh:
+    material = trimesh.visual.material.PBRMaterial(
+        name=name,
+        baseColorTexture=Image.fromarray(mesh.texture),
+        baseColorFactor=[255, 255, 255, 255],
+        metallicFactor=0.0,
+        roughnessFactor=1.0,
+    )
+    visual = trimesh.visual.TextureVisuals(uv=mesh.uv, material=material)
+    return trimesh.Trimesh(mesh.vertices, mesh.faces, visual=visual, process=False)
+
+
+# glTF sampler: bilinear magnification, trilinear (mipmapped) minification, clamped edges.
+GLTF_SAMPLER = {"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}
+
+
+def _unlit_glb(glb: bytes) -> bytes:
+    """The GLB with KHR_materials_unlit on every material and :data:`GLTF_SAMPLER` on every
+    texture (trimesh writes neither)."""
+    magic, version, _ = struct.unpack_from("<4sII", glb, 0)
+    size, kind = struct.unpack_from("<I4s", glb, 12)
+    if magic != b"glTF" or version != 2 or kind != b"JSON":
+        raise ValueError("not a glTF 2 binary with a JSON first chunk")
+    doc = json.loads(glb[20 : 20 + size])
+    rest = glb[20 + size :]
+    for material in doc.get("materials", []):
+        material.setdefault("extensions", {})["KHR_materials_unlit"] = {}
+    doc["extensionsUsed"] = sorted(set(doc.get("extensionsUsed", [])) | {"KHR_materials_unlit"})
+    if doc.get("textures"):
+        doc["samplers"] = [GLTF_SAMPLER]
+        for texture in doc["textures"]:
+            texture["sampler"] = 0
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    body = struct.pack("<I4s", len(text), b"JSON") + text + rest
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def _mtl(name: str, texture_file: str) -> str:
+    # White diffuse (viewers multiply map_Kd by Kd), no specular, no lighting model: the
+    # texture already holds the photographed appearance.
+    return (
+        "# written by neuralsurf\n"
+        f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nNs 0\nillum 0\nmap_Kd {texture_file}\n"
+    )
+
+
+def textured_files(mesh: TexturedMesh, path: Path) -> dict[Path, bytes]:
+    """The files (path -> contents) of a textured mesh saved as ``path`` (.obj or .glb)."""
+    name = path.stem
+    match path.suffix.lower():
+        case ".glb":
+            glb = _trimesh_textured(mesh, name).export(file_type="glb")
+            return {path: _unlit_glb(glb)}
+        case ".obj":
+            text, _ = trimesh.exchange.obj.export_obj(
+                _trimesh_textured(mesh, name),
+                include_normals=False,
+                include_texture=True,
+                return_texture=True,
+                mtl_name=f"{name}.mtl",
+            )
+            png = io.BytesIO()
+            Image.fromarray(mesh.texture).save(png, format="png")
+            return {
+                path.with_suffix(".png"): png.getvalue(),
+                path.with_suffix(".mtl"): _mtl(name, f"{name}.png").encode(),
+                path: text.encode(),
+            }
+        case ".ply":
+            raise NeuralsurfError(
+                f"cannot save a textured mesh as {where(path)}: PLY carries vertex colours, "
+                "not a texture (save as .glb or .obj, or leave out --texture)"
+            )
+        case suffix:
+            raise NeuralsurfError(
+                f"cannot save mesh {where(path)}: unknown format '{suffix}' "
+                f"(expected {', '.join(SAVE_SUFFIXES)})"
+            )
+
+
+def save_mesh(mesh: Mesh | TexturedMesh, path: Path | str) -> None:
+    """Save as .ply (binary, with vertex colours if present), .obj or .glb, atomically.
+
+    A :class:`TexturedMesh` is saved as .glb (texture embedded) or .obj (with NAME.mtl and
+    NAME.png beside it, written before the .obj that names them)."""
     path = Path(path)
+    if isinstance(mesh, TexturedMesh):
+        for file, data in textured_files(mesh, path).items():
+            atomic_write(file, data)
+        return
     suffix = path.suffix.lower()
     match suffix:
         case ".ply":

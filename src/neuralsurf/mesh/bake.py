@@ -1,0 +1,153 @@
+"""A trained run's colours baked onto a mesh (vertex colours or a UV texture), in world units.
+
+The mesh is taken back into the run's normalised frame, where the field lives, shaded there
+(:mod:`neuralsurf.mesh.texture`), and mapped to the capture's world coordinates again.
+
+    >>> from neuralsurf.mesh import save_mesh, texture
+    >>> from neuralsurf.train.run import open_run
+    >>> save_mesh(texture(open_run("runs/x"), target_faces=100_000), "runs/x/mesh.glb")
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from PIL import Image
+
+from neuralsurf.atomic import atomic_write_bytes
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.mesh.decimate import decimate
+from neuralsurf.mesh.extract import Mesh, crop_to_sphere, extract_mesh, transform
+from neuralsurf.mesh.texture import (
+    Cameras,
+    RadianceFn,
+    TexturedMesh,
+    ViewMode,
+    bake_texture,
+    check_texture_size,
+    render_textured,
+    vertex_colors,
+)
+
+if TYPE_CHECKING:
+    from neuralsurf.train.run import Run
+
+DEFAULT_VIEW: ViewMode = "cameras"
+
+
+def radiance_fn(run: Run) -> RadianceFn:
+    """The run's colour network at points, normals and view directions (mean appearance)."""
+    state = run.field_state()
+
+    def radiance(x: torch.Tensor, normal: torch.Tensor, view_dir: torch.Tensor) -> torch.Tensor:
+        _, feature = run.model.sdf(x, state.level_mask)
+        return run.model.color(x, normal, view_dir, feature, None)
+
+    return radiance
+
+
+def _scene(run: Run, split: str):
+    from neuralsurf.data.load import load_scene
+
+    d = run.data
+    return load_scene(
+        d.path,
+        split=split,
+        downscale=run.cfg.downscale,
+        format=d.format,
+        holdout_every=d.holdout_every,
+        center=d.center,
+        radius=d.radius,
+        streaming=True,
+    )
+
+
+def training_cameras(run: Run) -> Cameras:
+    """The cameras the run was trained on, in its normalised frame (images are not read)."""
+    scene = _scene(run, "train")
+    return Cameras(scene.K.double().numpy(), scene.c2w.double().numpy(), scene.width, scene.height)
+
+
+def _local(run: Run, mesh: Mesh | None, resolution: int | None, progress: bool) -> Mesh:
+    """``mesh`` (world coordinates) in the run's normalised frame, or the run's own surface."""
+    if mesh is not None:
+        return transform(mesh, np.linalg.inv(run.to_world))
+    res = resolution or run.cfg.mesh_resolution
+    local = extract_mesh(
+        run.sdf_fn(), ((-1.0,) * 3, (1.0,) * 3), res, progress=progress, device=run.device
+    )
+    local = crop_to_sphere(local)
+    if len(local.faces) == 0:
+        raise NeuralsurfError(f"the SDF of run '{run.path}' has no zero level set to texture")
+    return local
+
+
+def texture(
+    run: Run,
+    mesh: Mesh | None = None,
+    target_faces: int | None = None,
+    size: int = 2048,
+    view: ViewMode = DEFAULT_VIEW,
+    resolution: int | None = None,
+    progress: bool = True,
+) -> TexturedMesh:
+    """A UV-textured mesh of a run, in the capture's world coordinates.
+
+    mesh: the surface to texture, in world coordinates (default: the run's own, extracted at
+    ``resolution``, default the run's ``mesh_resolution``); target_faces: decimate it first;
+    size: the texture's side in texels (a power of two); view: see
+    :data:`~neuralsurf.mesh.texture.ViewMode`.
+    """
+    check_texture_size(size)
+    local = _local(run, mesh, resolution, progress)
+    if target_faces is not None:
+        local = decimate(local, target_faces)
+    textured = bake_texture(
+        local,
+        run.sdf_fn(),
+        radiance_fn(run),
+        size,
+        h=run.field_state().eps,
+        view=view,
+        cameras=training_cameras(run) if view == "cameras" else None,
+        device=run.device,
+        progress=progress,
+    )
+    return textured.transformed(run.to_world)
+
+
+def colorize(run: Run, mesh: Mesh, target_faces: int | None = None) -> Mesh:
+    """``mesh`` (world coordinates), decimated to ``target_faces`` if given, with vertex
+    colours from the run's field (computed after decimation, at the new vertices)."""
+    local = transform(mesh, np.linalg.inv(run.to_world))
+    if target_faces is not None:
+        local = decimate(local, target_faces)
+    h = run.field_state().eps
+    local = vertex_colors(local, run.sdf_fn(), radiance_fn(run), h, device=run.device)
+    return transform(local, run.to_world)
+
+
+PREVIEW = "mesh_texture.png"  # in a run folder; the report shows it
+
+
+def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
+    """A PNG of the first held-out photo (a training photo when there are none) beside the
+    textured mesh (world coordinates) drawn from that photo's camera."""
+    try:
+        scene = _scene(run, "test")
+    except NeuralsurfError:
+        scene = _scene(run, "train")
+    cams = Cameras(
+        scene.K[:1].double().numpy(), scene.c2w[:1].double().numpy(), scene.width, scene.height
+    )
+    local = mesh.transformed(np.linalg.inv(run.to_world))
+    background = (1.0, 1.0, 1.0) if scene.background is None else scene.background
+    drawn = render_textured(local, cams, 0, background)
+    photo = scene.image(0).numpy()
+    both = np.concatenate([photo, drawn], 1)
+    image = Image.fromarray(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8))
+    atomic_write_bytes(path, lambda f: image.save(f, format="png"))
+    return Path(path)
