@@ -10,10 +10,10 @@ import argparse
 import sys
 from typing import NoReturn
 
-from neuralsurf.commands import demo, eval, fit, info, mesh, process, render
+from neuralsurf.commands import demo, eval, fit, info, mesh, process, render, view
 from neuralsurf.errors import NeuralsurfError
 
-COMMANDS = (info, process, fit, mesh, eval, render, demo)
+COMMANDS = (info, process, fit, mesh, eval, render, view, demo)
 
 
 class Parser(argparse.ArgumentParser):

@@ -1,0 +1,142 @@
+"""What the viewer renders: a model (a finished run's or the live trainer's), seen from the
+browser's camera, strip by strip so that a render can be abandoned when the camera moves and
+so that training gives the model away only in short slices (:mod:`neuralsurf.viewer.gate`)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from neuralsurf.field.model import NeuralSurface
+from neuralsurf.mesh import Mesh, crop_to_sphere, extract_mesh, transform
+from neuralsurf.render.image import normal_to_image, render_view
+from neuralsurf.render.occupancy import OccupancyGrid
+from neuralsurf.render.renderer import FieldState, SamplingConfig
+from neuralsurf.viewer.geometry import Similarity, strip_intrinsics, to_uint8, z_depth
+
+Mode = Literal["rgb", "normals", "depth"]
+
+
+@dataclass
+class ModelView:
+    """Everything a render or a mesh needs of a model at one step (read between steps)."""
+
+    model: NeuralSurface
+    state: FieldState
+    sampling: SamplingConfig
+    background: torch.Tensor | None
+    occupancy: OccupancyGrid | None
+    step: int
+
+
+Slice = Callable[[], AbstractContextManager]
+
+
+@dataclass
+class Strip:
+    """Rows ``row0:row1`` of a render: colours (rows, W, 3) uint8 and viser's background depth
+    (rows, W) float32 in world units."""
+
+    row0: int
+    row1: int
+    image: np.ndarray
+    depth: np.ndarray
+
+
+def colorize(
+    mode: Mode,
+    rgb: torch.Tensor,
+    normal: torch.Tensor,
+    depth: torch.Tensor,
+    opacity: torch.Tensor,
+    c2w: torch.Tensor,
+) -> torch.Tensor:
+    """A render as a picture (H, W, 3) in [0, 1]. Depth is grey over the bounding sphere's
+    depth range seen from the camera (white = near), the same for every strip and frame;
+    normals are camera-space colours (as in ``val/``) over white."""
+    match mode:
+        case "rgb":
+            return rgb
+        case "normals":
+            a = opacity.clamp(0, 1)[..., None]
+            return normal_to_image(normal, c2w) * a + (1 - a)
+        case "depth":
+            dist = float(c2w[:3, 3].norm())
+            near, far = max(dist - 1.0, 0.0), dist + 1.0
+            t = depth / opacity.clamp_min(1e-6)
+            g = (1 - (t - near) / (far - near)).clamp(0, 1) * (opacity > 0.5)
+            return g[..., None].expand(*g.shape, 3)
+
+
+def render_strips(
+    view: Callable[[], ModelView],
+    K: torch.Tensor,
+    c2w: torch.Tensor,
+    width: int,
+    height: int,
+    mode: Mode,
+    sim: Similarity,
+    rays_per_strip: int,
+    on_strip: Callable[[Strip], None],
+    abandon: Callable[[], bool] = lambda: False,
+    slice: Slice = nullcontext,
+    chunk: int = 4096,
+) -> bool:
+    """Render a view (K (3, 3), c2w (4, 4) normalised) in strips of rows, each in its own
+    ``slice()`` with the model ``view()`` returns there; ``on_strip`` gets each strip. Returns
+    False when ``abandon()`` said so between strips."""
+    rows = max(1, rays_per_strip // max(width, 1))
+    for row0 in range(0, height, rows):
+        if abandon():
+            return False
+        row1 = min(height, row0 + rows)
+        k = strip_intrinsics(K, row0)
+        with slice():
+            v = view()
+            was_training = v.model.training
+            v.model.eval()
+            try:
+                r = render_view(
+                    v.model,
+                    k,
+                    c2w,
+                    width,
+                    row1 - row0,
+                    v.state,
+                    v.sampling,
+                    v.background,
+                    chunk=chunk,
+                    occupancy=v.occupancy,
+                )
+            finally:
+                v.model.train(was_training)
+        img = colorize(mode, r.rgb, r.normal, r.depth, r.opacity, c2w)
+        on_strip(Strip(row0, row1, to_uint8(img), z_depth(r.depth, r.opacity, k, sim.scale)))
+    return True
+
+
+def coarse_mesh(
+    view: Callable[[], ModelView],
+    resolution: int,
+    to_world: np.ndarray,
+    slice: Slice = nullcontext,
+    device: torch.device | str = "cpu",
+) -> Mesh:
+    """Marching cubes of the SDF over the bounding sphere's cube, cropped to the sphere and
+    mapped to world coordinates; each chunk of SDF queries runs in its own ``slice()``."""
+
+    def sdf(x: torch.Tensor) -> torch.Tensor:
+        with slice():
+            v = view()
+            return v.model.sdf.sdf(x, v.state.level_mask)
+
+    # Blocks of 32 cells keep each slice short (33^3 points).
+    mesh = extract_mesh(
+        sdf, ((-1.0,) * 3, (1.0,) * 3), resolution, block=32, progress=False, device=device
+    )
+    return transform(crop_to_sphere(mesh), to_world)
