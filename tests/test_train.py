@@ -326,3 +326,23 @@ def test_cli_fit_bad_arguments(tmp_path, capsys, extra, message):
     assert main(["fit", SCENE, "-o", str(tmp_path / "run"), "--quiet", *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_time_budget_completes_the_whole_schedule(tmp_path):
+    """fit --minutes without --iterations lays the schedule over the budget: training ends at
+    the budget with the learning rate decayed, every level active and cos-annealing done,
+    whatever the machine's speed."""
+    cfg = tiny_config(iterations=3000)
+    cfg.budget_minutes = 0.05
+    run = tmp_path / "run"
+    summary = Trainer(cfg, DataSpec(SCENE), run).fit(progress=False)
+    assert "whole schedule done" in summary["reason"]
+    assert 3.0 <= summary["elapsed_s"] < 3.0 * 1.03 + 0.5  # one step past the budget at most
+    rows = read_log(run)
+    last = rows[-1]
+    assert last["schedule_step"] == 3000 and last["step"] < 3000
+    assert last["lr_factor"] == pytest.approx(cfg.schedule.decay_gamma**2)
+    assert last["active_levels"] == cfg.model.sdf.grid.levels and last["cos_anneal"] == 1.0
+    steps = [r["schedule_step"] for r in rows]
+    assert steps == sorted(steps), "the schedule never goes back"
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["schedule_step"] == 3000

@@ -53,7 +53,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="training steps (the learning-rate decay and cos-annealing are fractions of it; "
         "schedule.level_steps is not)",
     )
-    p.add_argument("--minutes", type=float, help="stop cleanly after this much training time")
+    p.add_argument(
+        "--minutes",
+        type=float,
+        help="train for this many minutes: the whole schedule (warm-up, levels, decay) is laid "
+        "over them; with --iterations, stop cleanly at this time instead",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --output")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train")
     p.add_argument(
@@ -183,6 +188,14 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
                 f"--resume continues run {where(run_dir)} on its own capture "
                 f"'{trainer.data.path}', not '{args.data}': leave DATA out"
             )
+        budget = trainer.cfg.budget_minutes
+        if budget is not None and (
+            args.iterations is not None or args.minutes not in (None, budget)
+        ):
+            raise NeuralsurfError(
+                f"run {where(run_dir)} lays its schedule over {budget:g} minutes and resumes "
+                "to that budget: leave --iterations and --minutes out"
+            )
         if args.iterations is not None:
             trainer.cfg.schedule.iterations = args.iterations
     else:
@@ -192,6 +205,8 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         cfg.downscale = args.downscale
         if args.iterations is not None:
             cfg.schedule.iterations = args.iterations
+        elif args.minutes is not None:
+            cfg.budget_minutes = args.minutes
         if args.device:
             cfg.device = args.device
         data = DataSpec(

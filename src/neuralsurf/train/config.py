@@ -24,6 +24,12 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    budget_minutes: float | None = None
+    """Lay the whole schedule over this much training time (``fit --minutes M`` without
+    ``--iterations``): at a fraction f of the budget every schedule (warm-up, hash levels,
+    curvature, cos-annealing, learning-rate decay) is where it would be at step
+    f x ``schedule.iterations``, however fast this machine steps, and training ends at the
+    budget with all of it done. None: ``schedule.iterations`` steps."""
     rays_per_step: int = 512
     """Rays per optimisation step, drawn from all training images. With several processes
     (torchrun) this is the effective batch of all of them together: each renders its share."""
@@ -193,6 +199,11 @@ def check(cfg: TrainConfig) -> TrainConfig:
         raise NeuralsurfError(
             f"setting 'mesh_resolution' must be 0 (no mesh) or at least 8, got "
             f"{cfg.mesh_resolution}"
+        )
+    if cfg.budget_minutes is not None and not 0 < cfg.budget_minutes < 1e6:
+        raise NeuralsurfError(
+            f"setting 'budget_minutes' must be a positive number of minutes, got "
+            f"{cfg.budget_minutes}"
         )
     if not sched.lr > 0:
         raise NeuralsurfError(f"setting 'schedule.lr' must be positive, got {sched.lr}")

@@ -37,10 +37,12 @@ class Run:
     to_world: np.ndarray  # (4, 4) normalised -> world
     background_color: torch.Tensor | None
     device: torch.device
+    schedule_step: int | None = None  # where the schedules are (time-budget runs), else step
 
     def field_state(self) -> FieldState:
         res = resolutions_of(self.model)
-        values = step_values(self.cfg.schedule, self.step, res, growth_of(res))
+        at = self.step if self.schedule_step is None else self.schedule_step
+        values = step_values(self.cfg.schedule, at, res, growth_of(res))
         return field_state(self.model, self.cfg, values)
 
     def occupancy(self) -> OccupancyGrid | None:
@@ -122,4 +124,5 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
         to_world,
         None if bg is None else torch.tensor(bg, device=dev),
         dev,
+        state.get("schedule_step"),
     )

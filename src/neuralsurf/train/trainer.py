@@ -249,6 +249,7 @@ class Trainer:
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
+            "schedule_step": self.schedule_step(),
             "elapsed": self.elapsed,
             "lr_scale": self.lr_scale,
             "rollbacks": self.rollbacks,
@@ -345,7 +346,7 @@ class Trainer:
         """One optimisation step; ``metrics["fault"]`` is 1 when it was skipped because the
         loss or a gradient was not finite (the parameters are then untouched)."""
         cfg = self.cfg
-        values = step_values(cfg.schedule, self.step, self.resolutions, self.growth)
+        values = step_values(cfg.schedule, self.schedule_step(), self.resolutions, self.growth)
         lr = cfg.schedule.lr * values.lr_factor * self.lr_scale
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -433,8 +434,16 @@ class Trainer:
         mask = self.current_state().level_mask
         return lambda x: self.model.sdf.sdf(x, mask)
 
+    def schedule_step(self) -> int:
+        """The step of ``schedule.iterations`` the schedules are at: this step, or for a
+        time-budget run the same fraction of the schedule as of the budget."""
+        if self.cfg.budget_minutes is None:
+            return self.step
+        done = min(1.0, self.elapsed / (self.cfg.budget_minutes * 60.0))
+        return int(done * self.cfg.schedule.iterations)
+
     def current_state(self) -> FieldState:
-        values = step_values(self.cfg.schedule, self.step, self.resolutions, self.growth)
+        values = step_values(self.cfg.schedule, self.schedule_step(), self.resolutions, self.growth)
         return field_state(self.model, self.cfg, values)
 
     def validate(self, writer) -> dict[str, float]:
@@ -536,12 +545,15 @@ class Trainer:
             s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)
         }
         budget = None if minutes is None else minutes * 60.0
+        by_time = cfg.budget_minutes is not None
+        if by_time:
+            budget = cfg.budget_minutes * 60.0
         bar = tqdm(
             total=cfg.schedule.iterations,
-            initial=self.step,
+            initial=self.schedule_step(),
             disable=not (progress and main),
             dynamic_ncols=True,
-            desc="fit",
+            desc=f"fit (schedule over {cfg.budget_minutes:g} min)" if by_time else "fit",
         )
 
         def log(row: dict) -> None:
@@ -561,7 +573,7 @@ class Trainer:
         faults = 0
         window_t, window_steps = time.perf_counter(), 0
         try:
-            while self.step < cfg.schedule.iterations:
+            while by_time or self.step < cfg.schedule.iterations:
                 signalled = self._stop_signal is not None
                 over = budget is not None and self.elapsed >= budget
                 # Every process stops at the same step, whichever saw the reason.
@@ -572,7 +584,10 @@ class Trainer:
                     self._stop_signal = self._stop_signal or signal.SIGTERM
                     break
                 if stop[1] > 0:
-                    reason = f"time budget of {minutes:g} min reached"
+                    budget_min = budget / 60.0
+                    reason = f"time budget of {budget_min:g} min reached"
+                    if by_time:
+                        reason += f" with the whole schedule done ({self.step} steps)"
                     break
                 t0 = time.perf_counter()
                 metrics = self.train_step()
@@ -606,9 +621,9 @@ class Trainer:
                                 file=sys.stderr,
                             )
                         bar.reset(total=cfg.schedule.iterations)
-                        bar.update(self.step)
+                        bar.update(self.schedule_step())
                         continue
-                    bar.update(1)
+                    bar.update(self.schedule_step() - bar.n)
                     continue
                 faults = 0
                 if main:
@@ -622,6 +637,8 @@ class Trainer:
                     metrics["rays_per_s"] = metrics["it_per_s"] * cfg.rays_per_step
                     window_t, window_steps = now, 0
                     metrics["step"] = self.step
+                    metrics["schedule_step"] = self.schedule_step()
+                    metrics["lr_factor"] = metrics["lr"] / cfg.schedule.lr
                     metrics["elapsed_s"] = self.elapsed
                     log(metrics)
                     if writer is not None:
@@ -637,15 +654,17 @@ class Trainer:
                 if main:
                     for hook in between_steps:
                         hook(self, metrics if "step" in metrics else {})
+                t_extra = time.perf_counter()  # checkpoints and validation count as training
                 if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                     self.save()
                 if main and cfg.val_every and self.step % cfg.val_every == 0:
                     log({"step": self.step, **self.validate(writer)})
+                self.elapsed += time.perf_counter() - t_extra
                 for m in cfg.snapshot_minutes:
                     path = self.run_dir / "snapshots" / f"min{m:g}.pt"
                     if main and self.elapsed >= m * 60 and not path.exists():
                         save_checkpoint(path, self.state_dict())
-                bar.update(1)
+                bar.update(self.schedule_step() - bar.n)
             finished = True
         finally:
             bar.close()
