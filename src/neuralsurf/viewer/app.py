@@ -415,6 +415,11 @@ class Viewer:
         if cv.first_image_s is None:
             cv.first_image_s = time.perf_counter() - cv.connected_at
             self.stats.first_image_s.append(cv.first_image_s)
+            print(
+                f"viewer: first image sent to a browser {cv.first_image_s:.2f} s after it "
+                "connected",
+                flush=True,
+            )
         return True
 
     def _push(self, cv: ClientView, image: np.ndarray, depth: np.ndarray) -> None:

@@ -54,6 +54,7 @@ class TrainingViewer:
         self._last_refresh = 0.0
         self._last: dict = {}
         self.saved_at: list[int] = []
+        self.paused_slices = 0
         self.viewer = Viewer(
             self._view,
             trainer.scene.to_world.numpy(),
@@ -119,6 +120,7 @@ class TrainingViewer:
         if self.paused:
             self._update_gui()
             print(f"viewer: training paused at step {trainer.step}", flush=True)
+            before = self.gate.slices
             # A signal (Ctrl-C, SIGTERM) ends the pause: the trainer then stops and saves.
             while self.paused and getattr(trainer, "_stop_signal", None) is None:
                 self.gate.serve_for(0.1)
@@ -126,6 +128,7 @@ class TrainingViewer:
                     self._save_now()
                 if time.perf_counter() - self._last_gui >= GUI_EVERY_S:
                     self._update_gui()
+            self.paused_slices += self.gate.slices - before
             print(f"viewer: training resumed at step {trainer.step}", flush=True)
             self._update_gui()
         self.gate.between_steps()
