@@ -346,3 +346,30 @@ def test_time_budget_completes_the_whole_schedule(tmp_path):
     steps = [r["schedule_step"] for r in rows]
     assert steps == sorted(steps), "the schedule never goes back"
     assert torch.load(run / "checkpoint.pt", weights_only=False)["schedule_step"] == 3000
+
+
+@pytest.mark.parametrize("explore", [0.0, 0.0625])
+def test_an_empty_occupancy_grid_cannot_freeze_the_surface(tmp_path, explore):
+    """The fox's collapse on a small case: an SDF with no surface inside the sphere (its
+    output pushed up by 0.75) empties the occupancy grid at its first refresh. Without
+    exploring rays nothing is sampled again and the SDF never moves; with them the SDF keeps
+    learning and the grid finds a surface again."""
+    cfg = tiny_config(iterations=150)
+    cfg.sampling = dataclasses.replace(
+        cfg.sampling,
+        occupancy_res=32,
+        occupancy_every=8,
+        occupancy_warmup=0,
+        occupancy_explore=explore,
+    )
+    trainer = Trainer(cfg, DataSpec(SCENE), tmp_path / "run")
+    with torch.no_grad():
+        trainer.model.sdf.linears[-1].bias[0] += 0.75
+    trainer.fit(progress=False)
+    rows = [r for r in read_log(tmp_path / "run") if "loss" in r]
+    if explore == 0:
+        # The collapse: no ray sampled and no surface, for good.
+        assert all(r["sampled_rays"] == 0 and r["occupancy"] == 0.0 for r in rows)
+    else:
+        assert rows[0]["occupancy"] == 0.0 and all(r["sampled_rays"] > 0 for r in rows)
+        assert rows[-1]["occupancy"] > 0.0, [r["occupancy"] for r in rows[::10]]

@@ -1,0 +1,162 @@
+"""Image fidelity versus training time on real captures: held-out and training-view PSNR/SSIM.
+
+    python bench/real.py --data ../shared/data/dtu_scan24 --downscale 4 --minutes 15 \
+        [--points 5,10] [--views 3] [--set key=value ...] [--iterations N] \
+        [--output RUN] [--no-fit] [--json out.json] [--plot curves.png]
+
+Runs ``neuralsurf fit DATA --minutes M`` (the schedule laid over the budget; with
+``--iterations N`` a fixed-step schedule stopped at the budget instead) with snapshots at
+``--points``, then renders ``--views`` held-out views and as many training views (evenly
+spread) at the training resolution from every snapshot and the final checkpoint, and
+reports PSNR and SSIM against the photos. Training-view PSNR beside held-out PSNR tells
+underfitting (both low) from overfitting (training high, held-out low). The snapshots of a
+budget run are points of *that* run, whose schedule is not finished at them: compare runs
+at their own budgets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralsurf.chunks import Chunks
+from neuralsurf.commands.render import render_camera
+from neuralsurf.eval.image import psnr, ssim
+from neuralsurf.train.checkpoint import CHECKPOINT
+from neuralsurf.train.run import open_run
+
+
+def spread(n: int, k: int) -> list[int]:
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
+
+
+def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dict:
+    r = open_run(run_dir, "cpu", checkpoint)
+    scene = r.data.load(split, r.cfg.downscale)
+    occ = r.occupancy()
+    chunks = Chunks(r.cfg.render_chunk, "rays")
+    scores = []
+    for i in spread(len(scene), views):
+        dist = None if scene.distortion is None else scene.distortion[i]
+        with torch.no_grad():
+            img = render_camera(
+                r, scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks
+            )
+        pred, gt = img.rgb.numpy(), scene.image(i).numpy()
+        scores.append((psnr(pred, gt), ssim(pred, gt)))
+    return {
+        f"{split}_psnr": float(np.mean([s[0] for s in scores])),
+        f"{split}_ssim": float(np.mean([s[1] for s in scores])),
+        f"{split}_views": len(scores),
+    }
+
+
+def measure(run_dir: Path, checkpoint: Path, views: int) -> dict:
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    row = {
+        "checkpoint": str(checkpoint),
+        "step": int(state["step"]),
+        "train_minutes": float(state["elapsed"]) / 60,
+    }
+    t0 = time.perf_counter()
+    row |= image_scores(run_dir, checkpoint, "test", views)
+    row |= image_scores(run_dir, checkpoint, "train", views)
+    row["eval_s"] = time.perf_counter() - t0
+    return row
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    t = [r["train_minutes"] for r in rows]
+    ax.plot(t, [r["test_psnr"] for r in rows], "o-", label="held-out views")
+    ax.plot(t, [r["train_psnr"] for r in rows], "s--", label="training views")
+    ax.set_xlabel("training minutes")
+    ax.set_ylabel("PSNR (dB)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", default=str(Path(__file__).parents[1] / "../shared/data/dtu_scan24"))
+    p.add_argument("--downscale", type=int, default=4)
+    p.add_argument("--preset", default="neuralangelo-fast")
+    p.add_argument("--minutes", type=float, default=15.0)
+    p.add_argument("--iterations", type=int, help="fixed-step schedule, stopped at --minutes")
+    p.add_argument("--points", default="", help="snapshot minutes to measure besides the end")
+    p.add_argument("--views", type=int, default=3, help="held-out (and training) views rendered")
+    p.add_argument("--set", action="append", default=[], help="config override for fit")
+    p.add_argument("--output", help="run folder (default: a new folder under bench/runs/)")
+    p.add_argument("--no-fit", action="store_true", help="measure the existing --output run")
+    p.add_argument("--json")
+    p.add_argument("--plot", help="PNG of PSNR versus minutes")
+    args = p.parse_args()
+
+    points = [float(m) for m in args.points.split(",") if m]
+    run_dir = Path(args.output or f"bench/runs/real-{time.strftime('%Y%m%d-%H%M%S')}")
+    cmd = [sys.executable, "-m", "neuralsurf", "fit", args.data, "-o", str(run_dir), "--quiet"]
+    cmd += ["--downscale", str(args.downscale), "--preset", args.preset, "--no-mesh"]
+    cmd += ["--minutes", f"{args.minutes:g}"]
+    if args.iterations:
+        cmd += ["--iterations", str(args.iterations)]
+    if points:
+        cmd += ["--set", "snapshot_minutes=[" + ",".join(f"{m:g}" for m in points) + "]"]
+    for s in args.set:
+        cmd += ["--set", s]
+    fit_wall = None
+    if not args.no_fit:
+        print(" ".join(cmd), flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        fit_wall = time.perf_counter() - t0
+
+    rows = []
+    for m in points:
+        snap = run_dir / "snapshots" / f"min{m:g}.pt"
+        if snap.exists():
+            rows.append({"minutes": m, **measure(run_dir, snap, args.views)})
+            print(json.dumps(rows[-1]), flush=True)
+    final = measure(run_dir, run_dir / CHECKPOINT, args.views)
+    rows.append({"minutes": final["train_minutes"], **final})
+    print(json.dumps(rows[-1]), flush=True)
+
+    print(f"\n{'min':>6} {'step':>6} {'test PSNR':>9} {'SSIM':>6} {'train PSNR':>10} {'SSIM':>6}")
+    for r in rows:
+        print(
+            f"{r['train_minutes']:6.1f} {r['step']:6d} {r['test_psnr']:9.2f} "
+            f"{r['test_ssim']:6.3f} {r['train_psnr']:10.2f} {r['train_ssim']:6.3f}"
+        )
+    result = {
+        "data": args.data,
+        "downscale": args.downscale,
+        "preset": args.preset,
+        "minutes": args.minutes,
+        "iterations": args.iterations,
+        "overrides": args.set,
+        "fit_wall_s": fit_wall,
+        "points": rows,
+    }
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    if args.plot:
+        plot(rows, Path(args.plot), f"{Path(args.data).name} x{args.downscale}, {args.preset}")
+
+
+if __name__ == "__main__":
+    main()
