@@ -4,7 +4,8 @@ thread that renders each browser's view progressively.
 Progressive rendering: when a browser's camera moves, the worker renders a small image
 (a quarter of ``max_side``) and shows it; once the camera has been still for a moment it
 renders at twice the size, then at full size, each new image painted strip by strip over
-the previous one. A strip whose camera has moved on is not rendered. When the model changes
+the previous one. A refinement whose camera has moved on is dropped (the small image is
+always finished, so a camera that keeps moving keeps getting images). When the model changes
 (a new checkpoint, training steps), the current size is rendered again over the old image.
 """
 
@@ -155,6 +156,11 @@ class Viewer:
         sim = Similarity.of(self.to_world)
         self.world = sim is not None
         self.sim = sim or Similarity.identity()
+        if not self.world:
+            print(
+                "viewer: the run's frame mirrors or shears the capture's world coordinates: "
+                "showing the normalised frame"
+            )
         self.rays_per_strip = rays_per_strip
         self.stats = ViewerStats()
         self.model_version = 0
@@ -236,11 +242,13 @@ class Viewer:
 
     def _place(self, client: viser.ClientHandle, cam: CameraState) -> None:
         forward = cam.rotation[:, 2]
+        # Orbit about the point of the view axis nearest the sphere's centre.
+        ahead = max(float((self.sim.translation - cam.position) @ forward), 0.1 * self.sim.scale)
         with client.atomic():
             client.camera.up_direction = tuple(self.up.tolist())
             client.camera.fov = float(cam.fov_y)
             client.camera.position = tuple(cam.position.tolist())
-            client.camera.look_at = tuple((cam.position + forward).tolist())
+            client.camera.look_at = tuple((cam.position + ahead * forward).tolist())
             client.camera.wxyz = tuple(quat_from_matrix(cam.rotation).tolist())
 
     # -- controls -------------------------------------------------------------------------------
@@ -386,11 +394,13 @@ class Viewer:
                 pushed[0] = time.perf_counter()
 
         def abandon() -> bool:
+            # The smallest image is always finished: a camera that keeps moving still gets
+            # one image after another.
             return (
                 self._stop.is_set()
                 or cv.client.client_id not in self._clients
                 or not self.show_render.value
-                or self._key(cv.client) != key
+                or (level > 0 and self._key(cv.client) != key)
             )
 
         done = render_strips(

@@ -22,7 +22,7 @@ from neuralsurf.viewer.gate import StepGate
 from neuralsurf.viewer.render import ModelView
 
 REFRESH_S = 2.0  # the render shows newer weights at most this often
-GUI_EVERY_S = 0.5  # status text and curves are sent at most this often
+GUI_EVERY_S = 1.0  # status text and curves are sent at most this often (each redraws the page)
 MAX_POINTS = 2000  # points per curve (older ones thinned out)
 
 

@@ -1,0 +1,258 @@
+"""What the web viewer costs training, and how soon a browser shows the first image.
+
+    flock /tmp/neuralsurf-heavy.lock python bench/viewer.py --data ../shared/data/spot \
+        --downscale 4 --steps 400 --view RUN [--screenshot docs/viewer.png] [--json out.json]
+
+Training (``neuralsurf fit``, default preset, no validation renders or checkpoints so that
+only the viewer differs) runs three times: without a viewer; with ``--viewer`` and a browser
+whose camera stays still; with the browser's camera orbiting the whole time (mouse drags).
+Its it/s is the wall-clock rate of the steps after ``--measure-from`` (from ``log.jsonl``,
+whose windows include the time the viewer takes between steps). The browser is headless
+chromium on the same machine, so its own CPU time (reported) competes with training too;
+over an SSH tunnel it runs on the user's machine instead.
+
+Then ``neuralsurf view RUN``: seconds from opening the page to the render on screen (the
+centre of the view is no longer the empty background), and the server's own count from
+the browser's connection to the first image sent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+
+
+class Proc:
+    """A neuralsurf command whose output lines are read as they come."""
+
+    def __init__(self, args: list[str]):
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "neuralsurf", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        self.q: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            self.q.put(line.rstrip("\n"))
+        self.q.put(None)
+
+    def wait_for(self, pattern: str, timeout: float = 300) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                line = self.q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            self.lines.append(line)
+            if m := re.search(pattern, line):
+                return m
+        raise RuntimeError(f"no line matching {pattern!r}:\n" + "\n".join(self.lines))
+
+    def finish(self) -> int:
+        rc = self.p.wait()
+        while (line := self.q.get()) is not None:
+            self.lines.append(line)
+        return rc
+
+
+def chromium_cpu_s() -> float:
+    """CPU seconds (user + system) of the running chromium processes."""
+    total = 0
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            if b"chromium" not in cmd.split(b"\0")[0]:
+                continue
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+        except OSError:
+            continue
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def open_page(pw, url: str, size=(1280, 800)):
+    browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=60_000)
+    return browser, page
+
+
+def close_notice(page) -> None:
+    note = page.locator(".mantine-Notification-closeButton")
+    for _ in range(50):
+        if note.count():
+            note.first.click()
+            return
+        time.sleep(0.1)
+
+
+def it_per_s(run: Path, measure_from: int) -> float:
+    """Wall-clock it/s over the logged windows after ``measure_from`` (equal windows of
+    log_every steps, so the rate of all of them is the harmonic mean)."""
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    rates = [r["it_per_s"] for r in rows if "it_per_s" in r and r["step"] > measure_from]
+    return len(rates) / sum(1 / r for r in rates)
+
+
+def fit(args, condition: str, out: Path) -> dict:
+    cmd = ["fit", args.data, "--downscale", str(args.downscale), "-o", str(out)]
+    cmd += ["--iterations", str(args.steps), "--quiet", "--no-mesh"]
+    for s in ("log_every=10", "val_every=0", "checkpoint_every=0", *args.set):
+        cmd += ["--set", s]
+    result: dict = {"condition": condition}
+    if condition == "none":
+        t0 = time.perf_counter()
+        proc = Proc(cmd)
+        assert proc.finish() == 0, "\n".join(proc.lines)
+        result["wall_s"] = time.perf_counter() - t0
+    else:
+        from playwright.sync_api import sync_playwright
+
+        proc = Proc([*cmd, "--viewer", "--port", "0"])
+        url = proc.wait_for(r"viewer: (http://\S+)").group(1)
+        with sync_playwright() as pw:
+            browser, page = open_page(pw, url, (1024, 700))
+            close_notice(page)
+            first = proc.wait_for(r"first image sent to a browser ([\d.]+) s")
+            result["first_image_s_while_training"] = float(first.group(1))
+            cpu0 = chromium_cpu_s()
+            t0 = time.perf_counter()
+            time.sleep(2.0)
+            # Measure from the browser's first image on (and not before --measure-from).
+            result["from_step"] = max(args.measure_from, last_step(out) + 10)
+            if condition == "moving":
+                box = page.locator("canvas").first.bounding_box()
+                cx, cy = box["x"] + box["width"] * 0.35, box["y"] + box["height"] * 0.5
+                page.mouse.move(cx + 100, cy)
+                page.mouse.down()
+                k = 0
+                while proc.p.poll() is None:
+                    a = k * 0.08
+                    page.mouse.move(cx + 100 * math.cos(a), cy + 40 * math.sin(a))
+                    k += 1
+                    time.sleep(0.03)
+                page.mouse.up()
+                result["mouse_moves"] = k
+            rc = proc.finish()
+            result["browser_cpu_s"] = chromium_cpu_s() - cpu0
+            result["wall_s"] = time.perf_counter() - t0
+            browser.close()
+        assert rc == 0, "\n".join(proc.lines)
+        m = re.search(
+            r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) slices",
+            "\n".join(proc.lines),
+        )
+        result.update(images=int(m[1]), strips=int(m[2]), viewer_s=float(m[3]))
+    result.setdefault("from_step", args.measure_from)
+    result["it_per_s"] = it_per_s(out, result["from_step"])
+    print(json.dumps(result), flush=True)
+    return result
+
+
+def last_step(run: Path) -> int:
+    lines = (run / "log.jsonl").read_text().splitlines()
+    return json.loads(lines[-1])["step"] if lines else 0
+
+
+def view(args) -> dict:
+    """Page opened -> render on screen, for a finished run; and the docs screenshot."""
+    from playwright.sync_api import sync_playwright
+
+    proc = Proc(["view", args.view, "--port", "0"])
+    url = proc.wait_for(r"viewer: (http://\S+)").group(1)
+    result: dict = {}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        t0 = time.perf_counter()
+        page.goto(url)
+        page.wait_for_selector("canvas", timeout=60_000)
+        result["page_to_canvas_s"] = time.perf_counter() - t0
+        with tempfile.TemporaryDirectory() as tmp:
+            shot = Path(tmp) / "s.png"
+            while time.perf_counter() - t0 < 120:
+                page.screenshot(path=str(shot))
+                img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+                # The middle of the 3D view (left of the panel), where the object is.
+                h, w = img.shape[:2]
+                patch = img[h // 2 - 30 : h // 2 + 30, int(w * 0.33) - 30 : int(w * 0.33) + 30]
+                if (np.abs(patch - 255).max(-1) > 30).mean() > 0.3:
+                    break
+                time.sleep(0.1)
+            result["page_to_first_render_s"] = time.perf_counter() - t0
+        result["server_connect_to_first_image_s"] = float(
+            proc.wait_for(r"first image sent to a browser ([\d.]+) s").group(1)
+        )
+        if args.screenshot:
+            close_notice(page)
+            time.sleep(8)  # refined
+            page.screenshot(path=args.screenshot)
+        browser.close()
+    proc.p.send_signal(2)
+    proc.finish()
+    print(json.dumps(result), flush=True)
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", default="../shared/data/spot")
+    p.add_argument("--downscale", type=int, default=4)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--measure-from", type=int, default=100)
+    p.add_argument("--set", action="append", default=[])
+    p.add_argument(
+        "--conditions", default="none,idle,moving", help="comma-separated: none, idle, moving"
+    )
+    p.add_argument("--view", help="a finished run for the time to first image")
+    p.add_argument("--screenshot", help="write a screenshot of the view there")
+    p.add_argument("--json")
+    args = p.parse_args()
+    results: dict = {"fit": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for c in args.conditions.split(","):
+            results["fit"].append(fit(args, c, Path(tmp) / c))
+        for r in results["fit"]:
+            # The rate changes along training: compare the same steps.
+            if r["condition"] != "none" and (Path(tmp) / "none").exists():
+                r["none_it_per_s"] = it_per_s(Path(tmp) / "none", r["from_step"])
+                r["ratio"] = r["it_per_s"] / r["none_it_per_s"]
+    for r in results["fit"]:
+        more = ""
+        if "ratio" in r:
+            more = f" vs {r['none_it_per_s']:.2f} without a viewer: {r['ratio']:.1%}"
+        print(f"{r['condition']:>7}: {r['it_per_s']:.2f} it/s, steps {r['from_step']}+{more}")
+    if args.view:
+        results["view"] = view(args)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
