@@ -184,9 +184,10 @@ def view(args) -> dict:
     """Page opened -> render on screen, for a finished run; and the docs screenshot."""
     from playwright.sync_api import sync_playwright
 
+    t_start = time.perf_counter()
     proc = Proc(["view", args.view, "--port", "0"])
     url = proc.wait_for(r"viewer: (http://\S+)").group(1)
-    result: dict = {}
+    result: dict = {"command_to_url_s": time.perf_counter() - t_start}
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 800})
