@@ -448,6 +448,24 @@ def test_ctrl_c_while_paused_keeps_the_training_state(tmp_path):
     assert load_checkpoint(run_dir / "checkpoint.pt")["step"] == 1
 
 
+def test_view_picks_up_a_new_checkpoint(tiny_run, tmp_path):
+    """A running training replaces RUN/checkpoint.pt: the viewer loads it and says so."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    later = tmp_path / "later"
+    assert main(["fit", *train_tiny(later, 35)]) == 0
+    proc = Proc(["view", str(run_dir), "--port", "0"])
+    try:
+        proc.wait_for(r"viewer: http://")
+        tmp = run_dir / ".checkpoint.pt.tmp"
+        shutil.copyfile(later / "checkpoint.pt", tmp)
+        tmp.replace(run_dir / "checkpoint.pt")  # as fit writes it: renamed into place
+        proc.wait_for(r"viewer: new checkpoint, step 35", timeout=60)
+    finally:
+        proc.stop()
+    assert proc.p.returncode == 0, "\n".join(proc.lines)
+
+
 def test_a_busy_port_is_named_and_the_next_one_used(tiny_run):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
