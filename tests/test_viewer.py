@@ -480,6 +480,12 @@ def test_a_busy_port_is_named_and_the_next_one_used(tiny_run):
             proc.stop()
 
 
+def test_the_command_line_does_not_import_viser():
+    """viser is an optional extra: only a viewer that starts imports it."""
+    code = "import sys, neuralsurf.cli; assert 'viser' not in sys.modules, 'viser imported'"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
