@@ -370,11 +370,11 @@ CASES: dict[str, Case] = {
     "fit: output is a file": Case(output_is_a_file, ("taken", "is a file")),
     "fit: no samples per ray": Case(
         lambda tmp, run: fit(tmp, SCENE, "--set", "sampling.coarse=0"),
-        ("sampling.coarse", "at least 1, got 0"),
+        ("sampling.coarse", "in [1, 1024], got 0"),
     ),
     "fit: negative rays per step": Case(
         lambda tmp, run: fit(tmp, SCENE, "--set", "rays_per_step=-4"),
-        ("rays_per_step", "at least 1, got -4"),
+        ("rays_per_step", "got -4"),
     ),
     # -- mesh ---------------------------------------------------------------------------------
     "mesh: missing run folder": Case(

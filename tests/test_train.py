@@ -73,6 +73,7 @@ def test_apply_overrides_nested_names_and_json_values():
             "model.sdf.grid.levels=6",
             "model.sdf.grid.backend=torch",  # not JSON: taken as a string
             "model.sdf.skips=[2, 3]",
+            "model.sdf.layers=4",
             "model.background.enabled=false",
             "schedule.lr=1",  # an int where a float is expected
             "schedule.decay_at=[0.5]",
@@ -90,9 +91,13 @@ def test_apply_overrides_nested_names_and_json_values():
     # Everything else is the preset's, and the preset object itself is untouched.
     assert cfg.model.sdf.grid.max_res == base.model.sdf.grid.max_res
     assert base.model.sdf.grid.levels == 12 and base.schedule.lr == 1e-2
-    # A whole sub-config as a JSON object.
+    # A sub-config as a JSON object changes the fields it names and keeps the preset's others
+    # (it used to reset them to the class defaults: the occupancy grid silently went off).
     cfg = apply_overrides(base, ['sampling={"coarse": 8, "importance_rounds": 0, "importance": 4}'])
-    assert cfg.sampling == SamplingConfig(8, 0, 4)
+    assert cfg.sampling == dataclasses.replace(
+        base.sampling, coarse=8, importance_rounds=0, importance=4
+    )
+    assert cfg.sampling.occupancy_res == 64
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from neuralsurf.bounds import setting
 from neuralsurf.encoding.cpp import hash_encode_cpu, load_extension
 from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
 
@@ -31,17 +32,17 @@ CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in rang
 class HashGridConfig:
     """Settings of the hash encoding."""
 
-    levels: int = 16
+    levels: int = setting(16, 1, 32)
     """Number of resolution levels L."""
-    features: int = 8
+    features: int = setting(8, 1, 16)
     """Features per level F (official Neuralangelo: 8; Instant-NGP default: 2)."""
-    log2_table: int = 22
+    log2_table: int = setting(22, 4, 24)
     """log2 of the table size T per level (official: 22; 19 fits a CPU comfortably)."""
-    min_res: int = 32
+    min_res: int = setting(32, 2, 65536)
     """Resolution of the coarsest level."""
-    max_res: int = 2048
+    max_res: int = setting(2048, 2, 65536)
     """Resolution of the finest level."""
-    init_scale: float = 1e-4
+    init_scale: float = setting(1e-4, 0, 1)
     """Table entries start uniform in [-init_scale, init_scale]."""
     backend: Literal["auto", "torch", "cpp", "triton"] = "auto"
     """Implementation: ``torch`` (vectorised pure-PyTorch reference, twice differentiable),

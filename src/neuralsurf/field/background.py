@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from neuralsurf.bounds import setting
 from neuralsurf.field.color import spherical_harmonics
 
 
@@ -20,13 +21,13 @@ class BackgroundConfig:
 
     enabled: bool | None = None
     """On/off; None = automatic: on unless the scene has a known background colour or masks."""
-    samples: int = 32
+    samples: int = setting(32, 1, 1024)
     """Samples per ray beyond the unit sphere (official: 32)."""
-    freqs: int = 10
+    freqs: int = setting(10, 0, 20)
     """Positional-encoding frequencies of the 4-d inverted-sphere coordinates."""
-    hidden: int = 128
+    hidden: int = setting(128, 2, 4096)
     """Width of the hidden layers."""
-    layers: int = 4
+    layers: int = setting(4, 1, 32)
     """Number of hidden layers of the density trunk."""
 
 

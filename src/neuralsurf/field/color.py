@@ -8,18 +8,20 @@ from typing import Literal
 import torch
 from torch import nn
 
+from neuralsurf.bounds import setting
+
 
 @dataclass
 class ColorConfig:
     """Settings of the colour network."""
 
-    hidden: int = 256
+    hidden: int = setting(256, 1, 4096)
     """Width of the hidden layers."""
-    layers: int = 4
+    layers: int = setting(4, 1, 32)
     """Number of hidden layers (official: 4)."""
-    sh_degree: int = 3
+    sh_degree: int = setting(3, 0, 3)
     """View directions are encoded with real spherical harmonics of bands 0..sh_degree."""
-    appearance_dim: int = 0
+    appearance_dim: int = setting(0, 0, 1024)
     """Size of the per-image appearance embedding (official: 8 where lighting varies; 0 = off)."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Matmuls of the MLP: ``bf16`` runs them under autocast (fp32 accumulate, fp32 output), a

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from neuralsurf.bounds import setting
 from neuralsurf.field.background import BackgroundConfig, BackgroundNeRF
 from neuralsurf.field.color import ColorConfig, ColorNetwork
 from neuralsurf.field.sdf import SDFConfig, SDFNetwork
@@ -19,7 +20,7 @@ class ModelConfig:
     sdf: SDFConfig = field(default_factory=SDFConfig)
     color: ColorConfig = field(default_factory=ColorConfig)
     background: BackgroundConfig = field(default_factory=BackgroundConfig)
-    init_variance: float = 0.3
+    init_variance: float = setting(0.3, -1, 1.5)
     """Initial s variance; the sharpness is ``inv_s = exp(10 * variance)`` (NeuS convention)."""
 
 

@@ -15,6 +15,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from neuralsurf.bounds import setting
 from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig
 
 
@@ -26,19 +27,19 @@ class SDFConfig:
     """``hashgrid`` (Neuralangelo) or ``fourier`` positional encoding (the NeuS baseline)."""
     grid: HashGridConfig = field(default_factory=HashGridConfig)
     """Hash-grid settings (when ``encoding`` is ``hashgrid``)."""
-    fourier_freqs: int = 6
+    fourier_freqs: int = setting(6, 1, 16)
     """Frequencies of the positional encoding (when ``encoding`` is ``fourier``)."""
-    hidden: int = 256
+    hidden: int = setting(256, 1, 4096)
     """Width of the hidden layers."""
-    layers: int = 1
+    layers: int = setting(1, 1, 32)
     """Number of hidden layers (official Neuralangelo: 1; NeuS: 8)."""
     skips: tuple[int, ...] = ()
     """Hidden layers that also receive the network input (NeuS: (4,))."""
-    feature_dim: int = 256
+    feature_dim: int = setting(256, 1, 4096)
     """Size of the feature vector passed to the colour network."""
-    softplus_beta: float = 100.0
+    softplus_beta: float = setting(100.0, 0, 10000.0, open_lo=True)
     """Sharpness of the softplus activation."""
-    init_radius: float = 0.5
+    init_radius: float = setting(0.5, 0, 1, open_lo=True)
     """Radius of the sphere the geometric initialisation produces."""
     inside_out: bool = False
     """Flip the SDF sign (for indoor scenes seen from inside)."""

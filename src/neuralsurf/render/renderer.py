@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from neuralsurf.bounds import setting
 from neuralsurf.field.gradients import GradientMode, sdf_derivatives
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.jitter import keyed_uniform, random_keys
@@ -23,23 +24,23 @@ from neuralsurf.render.occupancy import OccupancyGrid
 class SamplingConfig:
     """How samples are placed along rays (official: 64 + 4 x 16, 32 background)."""
 
-    coarse: int = 64
+    coarse: int = setting(64, 1, 1024)
     """Stratified samples between the ray's entry into and exit from the unit sphere."""
-    importance_rounds: int = 4
+    importance_rounds: int = setting(4, 0, 8)
     """Rounds of hierarchical NeuS importance sampling (fixed inv_s = 64 * 2^round)."""
-    importance: int = 16
+    importance: int = setting(16, 0, 1024)
     """Samples added per round."""
-    occupancy_res: int = 0
+    occupancy_res: int = setting(0, 0, 512)
     """Resolution of the empty-space-skipping occupancy grid (0: off, sample the whole
     sphere as the official code does)."""
-    occupancy_every: int = 16
+    occupancy_every: int = setting(16, 1, None)
     """Steps between occupancy-grid refreshes from the SDF."""
-    occupancy_margin: float = 2.0
+    occupancy_margin: float = setting(2.0, 0, 1000, open_lo=True)
     """A cell is occupied when |SDF| at its centre is below this many cell diagonals."""
-    occupancy_warmup: int = 200
+    occupancy_warmup: int = setting(200, 0, None)
     """Steps before the grid first prunes: until then the SDF is barely its initial sphere
     and says nothing about where the surface is."""
-    occupancy_explore: float = 0.0625
+    occupancy_explore: float = setting(0.0625, 0, 1)
     """Fraction of each training batch's rays sampled over the whole sphere whatever the grid
     says, so a surface the grid does not (yet) mark still gets rays and gradients: a grid
     that pruned the foreground recovers at its next refresh instead of never."""

@@ -9,6 +9,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from neuralsurf.bounds import check_bounds, setting
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.model import ModelConfig
 from neuralsurf.render.renderer import SamplingConfig
@@ -24,46 +25,46 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
-    budget_minutes: float | None = None
+    budget_minutes: float | None = setting(None, 0, 1000000.0, open_lo=True)
     """Lay the whole schedule over this much training time (``fit --minutes M`` without
     ``--iterations``): at a fraction f of the budget every schedule (warm-up, hash levels,
     curvature, cos-annealing, learning-rate decay) is where it would be at step
     f x ``schedule.iterations``, however fast this machine steps, and training ends at the
     budget with all of it done. None: ``schedule.iterations`` steps."""
-    rays_per_step: int = 512
+    rays_per_step: int = setting(512, 1, 131072)
     """Rays per optimisation step, drawn from all training images. With several processes
     (torchrun) this is the effective batch of all of them together: each renders its share."""
-    downscale: int = 1
+    downscale: int = setting(1, 1, 1024)
     """Integer image downscale factor."""
-    seed: int = 0
+    seed: int = setting(0, 0, 9223372036854775807)
     """Seed of every random number generator."""
     device: Literal["cpu", "cuda", "auto"] = "auto"
     """Where to train (``auto``: cuda when available)."""
-    threads: int = 0
+    threads: int = setting(0, 0, 4096)
     """CPU threads for PyTorch (0: one per available core)."""
-    log_every: int = 10
+    log_every: int = setting(10, 1, None)
     """Steps between scalar logs (TensorBoard and log.jsonl)."""
-    val_every: int = 500
+    val_every: int = setting(500, 0, None)
     """Steps between validation renders of a held-out view (0: never)."""
-    val_downscale: int = 2
+    val_downscale: int = setting(2, 1, 4096)
     """Extra downscale of validation renders (they are for looking, not for metrics)."""
-    checkpoint_every: int = 500
+    checkpoint_every: int = setting(500, 0, None)
     """Steps between checkpoints (also written on Ctrl-C/SIGTERM and at the end)."""
-    snapshot_minutes: tuple[float, ...] = ()
+    snapshot_minutes: tuple[float, ...] = setting((), 0, 1000000.0, open_lo=True)
     """Also keep a copy of the checkpoint when the training time passes each of these
     (``RUN/snapshots/min{M}.pt``), e.g. for quality-versus-time curves."""
-    render_chunk: int = 1024
+    render_chunk: int = setting(1024, 1, 16777216)
     """Rays per chunk when rendering whole images."""
-    mesh_resolution: int = 512
+    mesh_resolution: int = setting(512, 0, 8192)
     """Marching-cubes resolution of the mesh written when training ends (0: no mesh)."""
-    mesh_block: int = 128
+    mesh_block: int = setting(128, 4, 1024)
     """Block size of the block-wise mesh extraction."""
-    fault_patience: int = 5
+    fault_patience: int = setting(5, 1, 1000000)
     """Consecutive steps with a non-finite loss or gradient (each skipped) before training
     rolls back to the last checkpoint."""
-    fault_lr_factor: float = 0.5
+    fault_lr_factor: float = setting(0.5, 0, 1, open_lo=True)
     """Learning-rate factor applied at each roll-back."""
-    fault_max_rollbacks: int = 3
+    fault_max_rollbacks: int = setting(3, 0, 1000)
     """Roll-backs allowed before training stops with an error."""
 
 
@@ -152,61 +153,49 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
             node = node[p]
         if parts[-1] not in node:
             raise NeuralsurfError(f"unknown setting '{key}'")
-        node[parts[-1]] = value
+        node[parts[-1]] = _merge(node[parts[-1]], value)
     return check(from_dict(TrainConfig, data))
 
 
+def _merge(current: Any, value: Any) -> Any:
+    """A partial object (``sampling={"coarse": 8}``) changes only the fields it names."""
+    if isinstance(current, dict) and isinstance(value, dict):
+        return {**current, **{k: _merge(current.get(k), v) for k, v in value.items()}}
+    return value
+
+
 def check(cfg: TrainConfig) -> TrainConfig:
-    """Reject counts and rates no run can use (a type check cannot: ``rays_per_step=-4`` is
-    an integer), naming the setting; returns ``cfg``."""
+    """Reject settings no run can use, naming the setting (a type check cannot:
+    ``rays_per_step=-4`` is an integer): every field's range (declared with the field),
+    finite floats, and the combinations that cannot work together; returns ``cfg``."""
+    check_bounds(cfg)
     grid, sched = cfg.model.sdf.grid, cfg.schedule
-    minimum = {
-        "rays_per_step": (cfg.rays_per_step, 1),
-        "downscale": (cfg.downscale, 1),
-        "threads": (cfg.threads, 0),
-        "log_every": (cfg.log_every, 1),
-        "val_every": (cfg.val_every, 0),
-        "val_downscale": (cfg.val_downscale, 1),
-        "checkpoint_every": (cfg.checkpoint_every, 0),
-        "render_chunk": (cfg.render_chunk, 1),
-        "mesh_resolution": (cfg.mesh_resolution, 0),
-        "mesh_block": (cfg.mesh_block, 4),
-        "sampling.coarse": (cfg.sampling.coarse, 1),
-        "sampling.importance_rounds": (cfg.sampling.importance_rounds, 0),
-        "sampling.importance": (cfg.sampling.importance, 0),
-        "sampling.occupancy_res": (cfg.sampling.occupancy_res, 0),
-        "sampling.occupancy_every": (cfg.sampling.occupancy_every, 1),
-        "model.sdf.grid.levels": (grid.levels, 0),
-        "model.sdf.grid.features": (grid.features, 1),
-        "model.sdf.grid.log2_table": (grid.log2_table, 1),
-        "model.sdf.grid.min_res": (grid.min_res, 2),
-        "model.sdf.grid.max_res": (grid.max_res, grid.min_res),
-        "model.sdf.hidden": (cfg.model.sdf.hidden, 1),
-        "model.sdf.layers": (cfg.model.sdf.layers, 1),
-        "model.sdf.feature_dim": (cfg.model.sdf.feature_dim, 1),
-        "model.color.hidden": (cfg.model.color.hidden, 1),
-        "model.color.layers": (cfg.model.color.layers, 1),
-        "model.background.samples": (cfg.model.background.samples, 1),
-        "schedule.iterations": (sched.iterations, 1),
-        "schedule.warmup": (sched.warmup, 0),
-        "schedule.level_steps": (sched.level_steps, 1),
-        "schedule.init_active_levels": (sched.init_active_levels, 1),
-    }
-    for name, (value, least) in minimum.items():
-        if value < least:
-            raise NeuralsurfError(f"setting '{name}' must be at least {least}, got {value}")
+    if grid.max_res < grid.min_res:
+        raise NeuralsurfError(
+            f"setting 'model.sdf.grid.max_res' must be at least min_res ({grid.min_res}), got "
+            f"{grid.max_res}"
+        )
     if 0 < cfg.mesh_resolution < 8:
         raise NeuralsurfError(
             f"setting 'mesh_resolution' must be 0 (no mesh) or at least 8, got "
             f"{cfg.mesh_resolution}"
         )
-    if cfg.budget_minutes is not None and not 0 < cfg.budget_minutes < 1e6:
+    bad_skip = [k for k in cfg.model.sdf.skips if not 0 < k < cfg.model.sdf.layers]
+    if bad_skip:
         raise NeuralsurfError(
-            f"setting 'budget_minutes' must be a positive number of minutes, got "
-            f"{cfg.budget_minutes}"
+            f"setting 'model.sdf.skips' names hidden layer {bad_skip[0]}, but the layers that "
+            f"can receive the input again are 1..{cfg.model.sdf.layers - 1}"
         )
-    if not sched.lr > 0:
-        raise NeuralsurfError(f"setting 'schedule.lr' must be positive, got {sched.lr}")
+    if (
+        sched.gradient == "analytical"
+        and cfg.model.sdf.encoding == "hashgrid"
+        and grid.backend in ("cpp", "triton")
+    ):
+        raise NeuralsurfError(
+            f"setting 'model.sdf.grid.backend'='{grid.backend}' has no second derivative, which "
+            "schedule.gradient='analytical' needs (the eikonal loss differentiates the "
+            "gradient): use backend 'auto' or 'torch'"
+        )
     return cfg
 
 

@@ -10,11 +10,10 @@ import torch
 
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
-from neuralsurf.native import use_cpu_settings
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
-from neuralsurf.train.config import TrainConfig, from_dict
+from neuralsurf.train.config import TrainConfig, check, from_dict
 from neuralsurf.train.schedules import growth_of, step_values
 from neuralsurf.train.trainer import (
     DataSpec,
@@ -90,7 +89,7 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
     file = Path(checkpoint) if checkpoint else path / CHECKPOINT
     state = load_checkpoint(file)
     try:
-        cfg = from_dict(TrainConfig, state["config"])
+        cfg = check(from_dict(TrainConfig, state["config"]))
         scene = state["scene"]
         model = build_model(cfg, scene["n_images"], scene["background"])
         data = DataSpec(**state["data"])
@@ -113,8 +112,6 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
             f"checkpoint {where(file)} does not match its config: {_first_problem(exc)}"
         ) from None
     model.to(dev).eval()
-    if dev.type == "cpu":
-        use_cpu_settings()
     return Run(
         path,
         cfg,

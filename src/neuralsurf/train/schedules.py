@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from neuralsurf.bounds import setting
 from neuralsurf.field.gradients import GradientMode
 
 
@@ -17,39 +18,39 @@ from neuralsurf.field.gradients import GradientMode
 class ScheduleConfig:
     """Optimisation length, learning rate, coarse-to-fine and loss-weight schedules."""
 
-    iterations: int = 500_000
+    iterations: int = setting(500_000, 1, 100000000)
     """Training steps."""
-    lr: float = 1e-3
+    lr: float = setting(1e-3, 0, 1, open_lo=True)
     """Peak learning rate (AdamW)."""
-    weight_decay: float = 1e-2
+    weight_decay: float = setting(1e-2, 0, 1)
     """AdamW weight decay."""
-    warmup: int = 5_000
+    warmup: int = setting(5_000, 0, None)
     """Linear learning-rate warm-up steps."""
-    decay_at: tuple[float, ...] = (0.6, 0.8)
+    decay_at: tuple[float, ...] = setting((0.6, 0.8), 0, 1)
     """Fractions of training at which the learning rate is multiplied by ``decay_gamma``."""
-    decay_gamma: float = 0.1
+    decay_gamma: float = setting(0.1, 0, 1, open_lo=True)
     """Learning-rate factor applied at each ``decay_at``."""
     gradient: GradientMode = "tetra4"
     """How SDF gradients and the Laplacian are computed."""
     progressive: bool = True
     """Coarse-to-fine: enable hash levels one by one (off: all levels from the start)."""
-    init_active_levels: int = 4
+    init_active_levels: int = setting(4, 1, 32)
     """Hash levels active at step 0 (official: 4 for DTU, 8 for Tanks and Temples)."""
-    level_steps: int = 5_000
+    level_steps: int = setting(5_000, 1, None)
     """Steps between enabling two levels."""
     eps_mode: Literal["level", "fixed"] = "level"
     """``level``: eps = 1 / resolution of the finest active level; ``fixed``: ``eps_fixed``."""
-    eps_fixed: float = 1e-3
+    eps_fixed: float = setting(1e-3, 0, 1, open_lo=True)
     """Finite-difference step when ``eps_mode`` is ``fixed``."""
-    eikonal_weight: float = 0.1
+    eikonal_weight: float = setting(0.1, 0, 10000.0)
     """Weight of the eikonal loss."""
-    curvature_weight: float = 5e-4
+    curvature_weight: float = setting(5e-4, 0, 10000.0)
     """Weight of the curvature loss (before warm-up and level decay)."""
-    curvature_warmup: int = 5_000
+    curvature_warmup: int = setting(5_000, 0, None)
     """Linear warm-up of the curvature weight."""
-    anneal_end: float = 0.1
+    anneal_end: float = setting(0.1, 0, 1)
     """Fraction of training over which the NeuS cos-annealing ratio goes from 0 to 1."""
-    mask_weight: float = 0.0
+    mask_weight: float = setting(0.0, 0, 10000.0)
     """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off."""
 
 

@@ -35,7 +35,6 @@ from neuralsurf.data.load import load_scene
 from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
-from neuralsurf.native import use_cpu_settings
 from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, render_rays
@@ -46,7 +45,7 @@ from neuralsurf.train.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from neuralsurf.train.config import TrainConfig, from_dict, save_json, to_dict
+from neuralsurf.train.config import TrainConfig, check, from_dict, save_json, to_dict
 from neuralsurf.train.schedules import StepValues, growth_of, step_values
 from neuralsurf.train.watch import SurfaceWatch
 
@@ -153,7 +152,7 @@ class Trainer:
         state = None
         if resume:
             state = load_checkpoint(ckpt_path)
-            cfg = from_dict(TrainConfig, state["config"])
+            cfg = check(from_dict(TrainConfig, state["config"]))
             data = DataSpec(**state["data"])
         elif ckpt_path.exists() and _trained_steps(ckpt_path) > 0:
             raise NeuralsurfError(
@@ -172,8 +171,6 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
         elif self.device.type == "cpu" and self.group.local_world > 1:
             torch.set_num_threads(max(1, threads_default() // self.group.local_world))
-        if self.device.type == "cpu":
-            use_cpu_settings()
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         try:
@@ -189,6 +186,7 @@ class Trainer:
                 "run"
             )
         self.background = use_background(cfg, self.scene)
+        check_memory(cfg, self.device)
         self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
         self._adam_impl = self._adam_kwargs()  # probed once: resume and roll-back reuse it
         self.optimizer = torch.optim.AdamW(
@@ -694,6 +692,26 @@ def check_fits(cfg: TrainConfig, scene: Scene) -> None:
             f"setting 'val_downscale'={cfg.val_downscale} leaves nothing of the "
             f"{scene.width}x{scene.height} validation view (at most "
             f"{min(scene.width, scene.height)})"
+        )
+
+
+def check_memory(cfg: TrainConfig, device: torch.device) -> None:
+    """Refuse a hash table that cannot fit before allocating it: parameters, gradient and
+    AdamW's two moments, four float32 copies (an upper bound: dense levels use less)."""
+    grid = cfg.model.sdf.grid
+    if cfg.model.sdf.encoding != "hashgrid":
+        return
+    need = 4 * 4 * grid.levels * grid.features * 2**grid.log2_table
+    if device.type == "cuda":
+        have = torch.cuda.get_device_properties(device).total_memory
+    else:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > 0.8 * have:
+        raise NeuralsurfError(
+            f"settings 'model.sdf.grid' (levels {grid.levels} x features {grid.features} x "
+            f"2^{grid.log2_table} entries) need {need / 2**30:.1f} GiB for the hash table and its "
+            f"optimiser state, more than this {device.type} device's {have / 2**30:.1f} GiB: "
+            "lower log2_table"
         )
 
 
