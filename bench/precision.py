@@ -34,6 +34,7 @@ from torch import nn
 from neuralsurf.eval.geometry import sample_surface
 from neuralsurf.field.gradients import sdf_derivatives
 from neuralsurf.mesh.io import load_mesh
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.train.run import open_run
 
 
@@ -117,6 +118,7 @@ def main() -> None:
     p.add_argument("--points", type=int, default=20000)
     p.add_argument("--json", type=Path)
     args = p.parse_args()
+    use_cpu_settings()  # what the neuralsurf command applies
     torch.manual_seed(0)
     run = open_run(args.run, device="cpu")
     mesh = load_mesh(args.run / "mesh.ply")

@@ -26,6 +26,7 @@ import torch
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.eval.geometry import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.train.checkpoint import CHECKPOINT
 from neuralsurf.train.run import open_run
 
@@ -68,6 +69,7 @@ def main() -> None:
     p.add_argument("--no-fit", action="store_true", help="measure the existing --output run")
     p.add_argument("--json")
     args = p.parse_args()
+    use_cpu_settings()  # what the neuralsurf command applies
 
     points = [float(m) for m in args.points.split(",") if m]
     run_dir = Path(args.output or f"bench/runs/quality-{time.strftime('%Y%m%d-%H%M%S')}")

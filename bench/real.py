@@ -29,6 +29,7 @@ import torch
 from neuralsurf.chunks import Chunks
 from neuralsurf.commands.render import render_camera
 from neuralsurf.eval.image import psnr, ssim
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.train.checkpoint import CHECKPOINT
 from neuralsurf.train.run import open_run
 
@@ -107,6 +108,7 @@ def main() -> None:
     p.add_argument("--json")
     p.add_argument("--plot", help="PNG of PSNR versus minutes")
     args = p.parse_args()
+    use_cpu_settings()  # what the neuralsurf command applies
 
     points = [float(m) for m in args.points.split(",") if m]
     run_dir = Path(args.output or f"bench/runs/real-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from neuralsurf.native import use_cpu_settings
 from neuralsurf.train.config import apply_overrides
 from neuralsurf.train.presets import preset
 from neuralsurf.train.trainer import DataSpec, Trainer
@@ -33,6 +34,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--json")
     args = p.parse_args()
+    use_cpu_settings()  # what the neuralsurf command applies
     cfg = apply_overrides(preset(args.preset), args.set)
     cfg.downscale = args.downscale
     with tempfile.TemporaryDirectory() as tmp:

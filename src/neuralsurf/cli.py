@@ -12,6 +12,7 @@ from typing import NoReturn
 
 from neuralsurf.commands import demo, eval, fit, info, mesh, process, render, view
 from neuralsurf.errors import NeuralsurfError
+from neuralsurf.native import cpu_settings
 
 COMMANDS = (info, process, fit, mesh, eval, render, view, demo)
 
@@ -40,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv  # for commands that relaunch themselves (fit --nproc)
     try:
-        return int(args.func(args) or 0)
+        with cpu_settings():
+            return int(args.func(args) or 0)
     except NeuralsurfError as exc:
         print(f"neuralsurf: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -13,6 +13,8 @@ from __future__ import annotations
 import ctypes
 import os
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -53,7 +55,7 @@ def load_extension():
     return _module
 
 
-def flush_denormals() -> bool:
+def flush_denormals(on: bool = True) -> bool:
     """Treat float32 denormals (|x| < 1.2e-38) as zero, in this thread and in PyTorch's
     intra-op threads, for the rest of the process. Returns whether the CPU supports it.
 
@@ -64,8 +66,8 @@ def flush_denormals() -> bool:
     (they inherit the flags)."""
     ext = load_extension()
     if ext is not None:
-        return bool(ext.flush_denormals(True))
-    return torch.set_flush_denormal(True)
+        return bool(ext.flush_denormals(on))
+    return torch.set_flush_denormal(on)
 
 
 def keep_freed_memory() -> bool:
@@ -88,6 +90,19 @@ def keep_freed_memory() -> bool:
 
 def use_cpu_settings() -> None:
     """The process-wide settings neuralsurf computes with on a CPU: denormals flushed
-    (:func:`flush_denormals`) and freed memory kept (:func:`keep_freed_memory`)."""
+    (:func:`flush_denormals`) and freed memory kept (:func:`keep_freed_memory`). The
+    ``neuralsurf`` command applies them (:func:`cpu_settings`); the library never changes
+    process-wide state by itself: call this before training or meshing from Python."""
     flush_denormals()
     keep_freed_memory()
+
+
+@contextmanager
+def cpu_settings() -> Iterator[None]:
+    """:func:`use_cpu_settings` for a block; denormals are honoured again after it, so a
+    program that runs a command in-process (the tests) gets its IEEE arithmetic back."""
+    use_cpu_settings()
+    try:
+        yield
+    finally:
+        flush_denormals(False)
