@@ -23,15 +23,31 @@ def read_image(path: Path, context: str | None = None) -> np.ndarray:
             mode = im.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
                 arr = np.asarray(im, dtype=np.float32) / 65535.0
+            elif mode == "F":
+                arr = np.asarray(im, dtype=np.float32)
+                if not (np.isfinite(arr).all() and arr.min() >= 0.0 and arr.max() <= 1.0):
+                    raise NeuralsurfError(
+                        f"cannot read image {label}: a floating-point image must hold values "
+                        f"in [0, 1] (this one spans {arr.min():g} to {arr.max():g})"
+                    )
             else:
-                if mode not in ("L", "RGB", "RGBA"):
-                    im = im.convert("RGBA" if "A" in mode else "RGB")
+                if _alpha(im):
+                    # Every form of transparency (an alpha band, premultiplied 'RGBa'/'La', a
+                    # palette's or a colour key's tRNS) becomes a straight RGBA alpha.
+                    im = im.convert("RGBA") if mode != "RGBA" else im
+                elif mode not in ("L", "RGB"):
+                    im = im.convert("RGB")
                 arr = np.asarray(im, dtype=np.float32) / 255.0
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise NeuralsurfError(f"cannot read image {label}: not a readable image ({exc})") from None
     if arr.ndim == 2:
         arr = arr[:, :, None]
     return arr
+
+
+def _alpha(im: Image.Image) -> bool:
+    """Whether an opened image carries transparency in any form Pillow has."""
+    return "A" in im.getbands() or "a" in im.mode or "transparency" in im.info
 
 
 def has_alpha(path: Path, context: str | None = None) -> bool:
@@ -42,7 +58,7 @@ def has_alpha(path: Path, context: str | None = None) -> bool:
     """
     try:
         with Image.open(path) as im:
-            return "A" in im.getbands()
+            return _alpha(im)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
         return read_image(path, context).shape[-1] == 4
 

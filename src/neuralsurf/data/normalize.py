@@ -45,6 +45,11 @@ class Normalization:
     def sphere(center, radius: float, rule: str, detail: str = "") -> Normalization:
         if not np.isfinite(radius) or radius <= 0:
             raise NeuralsurfError(f"the bounding sphere radius must be positive, got {radius}")
+        center = np.asarray(center, dtype=np.float64)
+        if center.shape != (3,) or not np.all(np.isfinite(center)):
+            raise NeuralsurfError(
+                f"the bounding sphere centre must be 3 finite numbers, got {center}"
+            )
         m = np.eye(4)
         m[:3, :3] *= radius
         m[:3, 3] = np.asarray(center, dtype=np.float64)
@@ -84,6 +89,10 @@ def normalize(
     radius: float | None = None,
 ) -> Normalization:
     """Choose the normalised frame for a capture (see the module docstring for the rules)."""
+    if center is not None and not (len(center) == 3 and np.all(np.isfinite(center))):
+        raise NeuralsurfError(f"--center must be 3 finite numbers, got {list(center)}")
+    if radius is not None and not (np.isfinite(radius) and radius > 0):
+        raise NeuralsurfError(f"--radius must be a positive number, got {radius}")
     if center is None and radius is None and capture.region is not None:
         return capture.region
     if center is not None and radius is not None:

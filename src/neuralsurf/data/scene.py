@@ -236,7 +236,8 @@ def build_scene(
             mask = None
             if arr.shape[-1] == 4:
                 rgb = imio.composite(arr, capture.alpha_background)
-                mask = arr[..., 3] > 0.5
+                if background is not None:  # alpha in every image: it is the mask
+                    mask = arr[..., 3] > 0.5
             elif arr.shape[-1] == 1:
                 rgb = np.repeat(arr, 3, -1)
             else:
@@ -253,10 +254,23 @@ def build_scene(
             mask = imio.resize(mask[..., None].astype(np.float32), downscale)[..., 0] > 0.5
         return np.ascontiguousarray(rgb), mask
 
+    notes = list(capture.notes)
     if is_rgba and capture.image_paths:
-        if imio.has_alpha(capture.image_paths[idx[0]], labels[idx[0]]):
+        # One rule for the whole capture (every split), from the images' headers: with alpha
+        # in every image the alpha is the mask and the background is known; with alpha in
+        # only some, each RGBA image is still composited on the background colour, but there
+        # are no masks and the background is scenery to model.
+        alpha = [imio.has_alpha(p, lab) for p, lab in zip(capture.image_paths, labels, strict=True)]
+        if all(alpha):
             background = capture.alpha_background
             has_masks = True
+        elif any(alpha):
+            first = capture.names[alpha.index(True)]
+            notes.append(
+                f"{sum(alpha)} of {len(alpha)} images have alpha (e.g. '{first}'): they are "
+                f"composited on {capture.alpha_background}; no masks (those need alpha in every "
+                "image) and the background is modelled"
+            )
     scene = Scene(
         format=capture.format,
         root=capture.root,
@@ -275,7 +289,7 @@ def build_scene(
         split_rule=rule,
         has_masks=has_masks,
         downscale=downscale,
-        notes=list(capture.notes),
+        notes=notes,
         _load=load,
         streaming=streaming,
     )

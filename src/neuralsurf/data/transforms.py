@@ -92,6 +92,9 @@ def _intrinsics(
         return v if v is not None else _number(top, key, label)
 
     w, h = get("w"), get("h")
+    for key, v in (("w", w), ("h", h)):
+        if v is not None and not 1 <= v < 1e6:
+            raise NeuralsurfError(f"{label}: '{key}' must be a positive image size, got {v:g}")
     if w is None or h is None:
         arr = read_image(image_path, label)
         h, w = arr.shape[:2]
