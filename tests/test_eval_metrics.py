@@ -306,3 +306,25 @@ def test_eval_command_culls_to_the_views(tmp_path, monkeypatch):
     assert everything["accuracy"] > 0.1
     assert culled["accuracy"] < 1e-6 and culled["n_pred"] < everything["n_pred"]
     assert culled["n_gt"] == 4000  # the whole ball is in view
+
+
+def test_precision_and_recall_do_not_depend_on_max_dist():
+    """max_dist bounds the distance search, which then knows only that farther samples are
+    farther (their distances come back inflated): with tau above max_dist, precision and
+    recall were computed from those (a surface 0.5 away, tau 0.5: precision 0.988 with a
+    bound of 0.1). They must equal the unbounded ones; only the means leave far samples out."""
+    import trimesh
+
+    from neuralsurf.eval.geometry import evaluate_geometry
+    from neuralsurf.mesh.extract import Mesh
+
+    fine = trimesh.creation.icosphere(subdivisions=6, radius=1.0)
+    coarse = trimesh.creation.icosphere(subdivisions=3, radius=1.5)  # 0.48-0.5 from `fine`
+    near = trimesh.creation.icosphere(subdivisions=3, radius=1.0)  # within max_dist
+    both = trimesh.util.concatenate([near, coarse])
+    gt, pred = Mesh(fine.vertices, fine.faces), Mesh(both.vertices, both.faces)
+    exact = evaluate_geometry(pred, gt, tau=0.495, samples=4000)
+    bounded = evaluate_geometry(pred, gt, tau=0.495, samples=4000, max_dist=0.1)
+    assert 0.2 < exact.precision < 0.95  # samples on both sides of tau
+    assert bounded.precision == exact.precision and bounded.recall == exact.recall
+    assert bounded.n_pred_excluded > 0  # the far ones are left out of the means only

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,7 +14,12 @@ import torch
 from neuralsurf.atomic import atomic_write, check_writable
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
-from neuralsurf.eval.geometry import GeometryMetrics, cull_points, evaluate_geometry
+from neuralsurf.eval.geometry import (
+    GeometryMetrics,
+    cull_points,
+    evaluate_geometry,
+    surface_area,
+)
 from neuralsurf.eval.image import lpips_or_none, psnr, ssim
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_geometry, load_mesh
@@ -208,16 +214,22 @@ def run(args: argparse.Namespace) -> int:
         raise NeuralsurfError("eval needs --gt GT (a mesh or point cloud), or --images for a run")
     if run_dir is not None:
         args.mesh = str(run_dir / "mesh.ply")
-    if args.tau <= 0:
-        raise NeuralsurfError(f"--tau must be positive, got {args.tau}")
-    if args.samples < 1:
-        raise NeuralsurfError(f"--samples must be at least 1, got {args.samples}")
-    if args.max_dist is not None and args.max_dist <= 0:
-        raise NeuralsurfError(f"--max-dist must be positive, got {args.max_dist}")
+    if not 0 < args.tau < math.inf:
+        raise NeuralsurfError(f"--tau must be a positive distance, got {args.tau}")
+    if not 1 <= args.samples <= 10**8:
+        raise NeuralsurfError(f"--samples must be between 1 and 10^8, got {args.samples}")
+    if args.max_dist is not None and not 0 < args.max_dist < math.inf:
+        raise NeuralsurfError(f"--max-dist must be a positive distance, got {args.max_dist}")
     for folder in ([run_dir] if run_dir else []) + ([Path(args.json).parent] if args.json else []):
         check_writable(folder)
     pred = load_mesh(args.mesh)
     gt = load_geometry(args.gt)
+    for path, geometry in ((args.mesh, pred), (args.gt, gt)):
+        if isinstance(geometry, Mesh) and not surface_area(geometry) > 0:
+            raise NeuralsurfError(
+                f"mesh {where(path)} has zero surface area (every triangle is degenerate): "
+                "there is nothing to measure"
+            )
     keep = scene_filter(args.cull) if args.cull else None
     metrics = evaluate_geometry(
         pred,

@@ -284,10 +284,19 @@ def point_to_mesh_distance(
     return best
 
 
+def _triangle_areas(mesh: Mesh) -> np.ndarray:
+    tri = mesh.vertices[mesh.faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def surface_area(mesh: Mesh) -> float:
+    return float(_triangle_areas(mesh).sum())
+
+
 def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
     """n points (n, 3) uniformly distributed over the mesh's area."""
     tri = mesh.vertices[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = _triangle_areas(mesh)
     total = area.sum()
     if not total > 0:
         raise NeuralsurfError("cannot sample a mesh with zero surface area")
@@ -397,7 +406,10 @@ def evaluate_geometry(
     accuracy and completeness (outliers and missing regions stop dominating the means);
     precision and recall always count every sample, a far one being a miss.
     """
-    d_pred, d_gt, _ = surface_distances(pred, gt, samples, max_dist, seed, keep)
+    # Distances up to the search bound are exact, beyond it only known to be larger: the bound
+    # must cover tau too, or a far sample would count as within tau.
+    bound = None if max_dist is None else max(max_dist, tau)
+    d_pred, d_gt, _ = surface_distances(pred, gt, samples, bound, seed, keep)
     accuracy, pred_out = _mean_within(d_pred, max_dist, "predicted")
     completeness, gt_out = _mean_within(d_gt, max_dist, "ground-truth")
     precision = float(np.mean(d_pred < tau))
