@@ -251,3 +251,19 @@ def test_lock_file_names_the_holder_and_is_removed(tmp_path):
     with folder_lock(folder, "mesh"):
         assert (folder / ".lock").read_text().split() == [str(os.getpid()), "mesh"]
     assert not folder.exists()  # it made the folder and nothing else was written there
+
+
+def test_a_write_removes_the_temporaries_a_killed_write_left(tmp_path):
+    from neuralsurf.atomic import atomic_write_text
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".mesh.ply.{dead.pid}-k3x9.tmp.ply"  # kill -9 during a mesh write
+    running = tmp_path / f".mesh.ply.{os.getppid()}-a1b2.tmp.ply"  # a writer still going
+    other = tmp_path / f".report.md.{dead.pid}-zz.tmp.md"  # another file's: its own next write
+    for p in (stale, running, other):
+        p.write_text("partial")
+    atomic_write_text(tmp_path / "mesh.ply", "complete")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [running.name, other.name, "mesh.ply"]
+    )

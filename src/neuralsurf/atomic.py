@@ -9,6 +9,7 @@ write (disk full, permission denied, read-only file system) becomes a
 from __future__ import annotations
 
 import errno
+import glob
 import os
 import tempfile
 from collections.abc import Callable, Iterator
@@ -57,6 +58,26 @@ def _read_umask() -> int:
 UMASK = _read_umask()
 
 
+def alive(pid: int) -> bool:
+    """Whether a process with this pid exists (on this machine)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Remove temporary files of earlier writes of ``path`` whose process is gone (killed
+    mid-write): the next write of a file cleans up after the last one, whatever ended it."""
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*-*.tmp{glob.escape(path.suffix)}"):
+        pid = tmp.name[len(path.name) + 2 :].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
 @contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """A temporary file name beside ``path`` (same suffix) for writers that only take a name,
@@ -64,8 +85,9 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path)
         fd, name = tempfile.mkstemp(
-            dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}"
+            dir=path.parent, prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}"
         )
     except OSError as exc:
         raise NeuralsurfError(f"cannot write {where(path)}: {problem(exc)}") from None

@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from neuralsurf.atomic import atomic_write_text
+from neuralsurf.atomic import alive, atomic_write_text
 from neuralsurf.data import colmap
 from neuralsurf.data.cameras import opengl_to_opencv
 from neuralsurf.data.images import read_mask
@@ -167,23 +167,13 @@ def clean_leftovers(output: Path) -> None:
     capture (put back if the kill came before the new one took its place)."""
     for partial in output.parent.glob(f".{output.name}.partial-*"):
         pid = partial.name.removeprefix(f".{output.name}.partial-").split("-")[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not alive(int(pid)):
             shutil.rmtree(partial, ignore_errors=True)
     for trash in output.parent.glob(f".{output.name}.old-*"):
         kept = trash / output.name
         if not output.exists() and kept.is_dir():
             os.replace(kept, output)
         shutil.rmtree(trash, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _replace_dir(partial: Path, output: Path) -> None:
