@@ -229,3 +229,20 @@ def neus_mask(width: int, height: int, i: int) -> np.ndarray:
     m = np.zeros((height, width), bool)
     m[2 + i % 3 : height - 3, 1 + i % 4 : width // 2 + i] = True
     return m
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The bad-input catalogue's cases per command (test_catalogue.py), passed and failed."""
+    counts: dict[str, list[int]] = {}
+    for outcome, column in (("passed", 0), ("failed", 1)):
+        for report in terminalreporter.stats.get(outcome, []):
+            nodeid = getattr(report, "nodeid", "")
+            if "test_catalogue.py::test_bad_input[" not in nodeid or report.when != "call":
+                continue
+            command = nodeid.split("[", 1)[1].split(":", 1)[0]
+            counts.setdefault(command, [0, 0])[column] += 1
+    if counts:
+        parts = [
+            f"{c} {p}" + (f" ({f} failed)" if f else "") for c, (p, f) in sorted(counts.items())
+        ]
+        terminalreporter.write_line("bad-input catalogue, cases per command: " + ", ".join(parts))

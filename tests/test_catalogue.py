@@ -300,6 +300,15 @@ def two_photos(tmp: Path, _run: Path) -> list[str]:
     return ["process", str(tmp / "photos"), "-o", str(tmp / "capture"), "--quiet"]
 
 
+def process_into(tmp: Path, output: str) -> list[str]:
+    """process with --overwrite into the photos, their parent, or a folder of the user's."""
+    for i in range(3):
+        write_rgb(tmp / "photos" / f"{i}.png", 40, 30, seed=i)
+    (tmp / "mine").mkdir()
+    (tmp / "mine" / "notes.txt").write_text("mine")
+    return ["process", str(tmp / "photos"), "-o", str(tmp / output), "--overwrite", "--quiet"]
+
+
 def broken_video(tmp: Path, _run: Path) -> list[str]:
     write_file(tmp, "clip.mp4", b"\x00\x00\x00\x18ftypmp42" + b"not a video" * 100)
     return ["process", str(tmp / "clip.mp4"), "-o", str(tmp / "capture"), "--quiet"]
@@ -330,6 +339,15 @@ CASES: dict[str, Case] = {
     "process: fewer than 3 photos": Case(two_photos, ("photos", "2 image(s)", "at least 3")),
     "process: a video that does not decode": Case(
         broken_video, ("clip.mp4", "cannot decode the video")
+    ),
+    "process: output is the photos": Case(
+        lambda tmp, run: process_into(tmp, "photos"), ("photos", "is the input")
+    ),
+    "process: output is the photos' parent": Case(
+        lambda tmp, run: process_into(tmp, "."), ("contains the input",)
+    ),
+    "process: --overwrite of a folder process did not write": Case(
+        lambda tmp, run: process_into(tmp, "mine"), ("mine", ".neuralsurf-capture")
     ),
     "process: missing folder": Case(
         lambda tmp, run: ["process", str(tmp / "nope"), "-o", str(tmp / "capture")],
@@ -376,6 +394,103 @@ CASES: dict[str, Case] = {
         lambda tmp, run: fit(tmp, SCENE, "--set", "rays_per_step=-4"),
         ("rays_per_step", "got -4"),
     ),
+    "fit: NaN sphere centre": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--center", "nan", "0", "0"), ("--center", "finite")
+    ),
+    "fit: infinite radius": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--radius", "inf"), ("--radius", "inf")
+    ),
+    "fit: NaN minutes": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--minutes", "nan"), ("--minutes", "nan")
+    ),
+    "fit: zero iterations": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--iterations", "0"), ("--iterations", "got 0")
+    ),
+    "fit: image width 0 in transforms.json": Case(
+        fit_on(lambda root: capture(root, w=0)), ("transforms.json", "'w'", "got 0")
+    ),
+    "fit: negative image height in transforms.json": Case(
+        fit_on(lambda root: capture(root, h=-3)), ("transforms.json", "'h'", "got -3")
+    ),
+    "fit: a 2^40 hash table": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "model.sdf.grid.log2_table=40"),
+        ("model.sdf.grid.log2_table", "got 40"),
+    ),
+    "fit: a hash table larger than memory": Case(
+        lambda tmp, run: fit(
+            tmp,
+            SCENE,
+            *("--set", "model.sdf.grid.log2_table=24", "--set", "model.sdf.grid.features=16"),
+            *("--set", "model.sdf.grid.levels=32"),
+        ),
+        ("model.sdf.grid", "GiB"),
+    ),
+    "fit: C++ grid with analytical gradients": Case(
+        lambda tmp, run: fit(
+            tmp,
+            SCENE,
+            *("--set", "model.sdf.grid.backend=cpp", "--set", "schedule.gradient=analytical"),
+        ),
+        ("model.sdf.grid.backend", "analytical"),
+    ),
+    "fit: validation downscale beyond the image": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "val_every=1", "--set", "val_downscale=1000"),
+        ("val_downscale", "1000", "16x16"),
+    ),
+    "fit: absurd mesh resolution": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "mesh_resolution=100000"),
+        ("mesh_resolution", "got 100000"),
+    ),
+    "fit: absurd mesh block": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "mesh_block=5000"), ("mesh_block", "got 5000")
+    ),
+    "fit: negative fault learning-rate factor": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "fault_lr_factor=-3"),
+        ("fault_lr_factor", "got -3"),
+    ),
+    "fit: negative eikonal weight": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "schedule.eikonal_weight=-1"),
+        ("schedule.eikonal_weight", "got -1"),
+    ),
+    "fit: zero hash levels": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "model.sdf.grid.levels=0"),
+        ("model.sdf.grid.levels", "got 0"),
+    ),
+    "fit: NaN learning rate": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "schedule.lr=NaN"),
+        ("schedule.lr", "finite", "nan"),
+    ),
+    "fit: explore fraction above one": Case(
+        lambda tmp, run: fit(tmp, SCENE, "--set", "sampling.occupancy_explore=2"),
+        ("sampling.occupancy_explore", "got 2"),
+    ),
+    "fit: --resume with --preset": Case(
+        lambda tmp, run: ["fit", "--resume", "-o", str(copy_run(tmp, run)), "--preset", "ng"],
+        ("--resume", "--preset"),
+    ),
+    # -- demo ---------------------------------------------------------------------------------
+    "demo: zero iterations": Case(
+        lambda tmp, run: ["demo", "-o", str(tmp / "demo"), "--iterations", "0"],
+        ("--iterations", "got 0"),
+    ),
+    "demo: negative minutes": Case(
+        lambda tmp, run: ["demo", "-o", str(tmp / "demo"), "--minutes", "-1"],
+        ("--minutes", "got -1"),
+    ),
+    "demo: output is a file": Case(
+        lambda tmp, run: [
+            "demo",
+            "-o",
+            str(write_file(tmp, "taken", "not a folder")),
+            "--iterations",
+            "2",
+        ],
+        ("taken", "is a file"),
+    ),
+    "demo: bad setting": Case(
+        lambda tmp, run: ["demo", "-o", str(tmp / "demo"), "--set", "rays_per_step=0"],
+        ("rays_per_step", "got 0"),
+    ),
     # -- mesh ---------------------------------------------------------------------------------
     "mesh: missing run folder": Case(
         lambda tmp, run: ["mesh", str(tmp / "nope")], ("nope", "not a run folder")
@@ -421,6 +536,16 @@ CASES: dict[str, Case] = {
     ),
     "eval: zero-face mesh": Case(evaluate(zero_faces), ("empty.ply", "no geometry")),
     "eval: NaN vertex": Case(evaluate(nan_vertex), ("nan.ply", "NaN")),
+    "eval: zero-area mesh": Case(
+        evaluate(
+            lambda tmp: write_file(
+                tmp, "flat.ply", ascii_ply("0 0 0\n0 0 0\n0 0 0\n", "3 0 1 2\n", 3, 1)
+            )
+        ),
+        ("flat.ply", "zero surface area"),
+    ),
+    "eval: NaN max-dist": Case(evaluate(None, None, "--max-dist", "nan"), ("--max-dist", "nan")),
+    "eval: NaN tau": Case(evaluate(None, None, "--tau", "nan"), ("--tau", "nan")),
     "eval: face index out of range": Case(
         evaluate(bad_face_index), ("badface.ply", "face indices")
     ),

@@ -10,13 +10,15 @@ import argparse
 import json
 from pathlib import Path
 
+from neuralsurf.atomic import check_writable
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.data.synthetic import shape as synthetic_shape
 from neuralsurf.eval.geometry import evaluate_geometry
+from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import Mesh, save_mesh
 from neuralsurf.report import write_report
 from neuralsurf.train.checkpoint import atomic_write_text
-from neuralsurf.train.config import apply_overrides
+from neuralsurf.train.config import apply_overrides, check_length
 from neuralsurf.train.presets import preset
 from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
@@ -52,7 +54,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.output)
+    check_length(args.minutes, args.iterations)
     cfg = apply_overrides(demo_config(args.iterations), args.set)
+    check_writable(run_dir)
+    with folder_lock(run_dir, "demo"):
+        return _demo(args, cfg, run_dir)
+
+
+def _demo(args: argparse.Namespace, cfg, run_dir: Path) -> int:
     data = DataSpec(f"synthetic:{args.shape}?views=32&size=64")
     trainer = Trainer(cfg, data, run_dir)
     summary = trainer.fit(minutes=args.minutes, progress=not args.quiet)

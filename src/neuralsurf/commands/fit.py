@@ -21,7 +21,7 @@ from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import save_mesh
 from neuralsurf.report import write_report
-from neuralsurf.train.config import apply_overrides
+from neuralsurf.train.config import apply_overrides, check_length
 from neuralsurf.train.presets import PRESETS, preset
 from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
@@ -160,10 +160,7 @@ def _given(argv: list[str], option: str) -> bool:
 
 def _fit(args: argparse.Namespace) -> int:
     run_dir = Path(args.output)
-    if args.minutes is not None and not 0 < args.minutes < 1e6:
-        raise NeuralsurfError(f"--minutes must be positive and finite, got {args.minutes}")
-    if args.iterations is not None and args.iterations <= 0:
-        raise NeuralsurfError(f"--iterations must be positive, got {args.iterations}")
+    check_length(args.minutes, args.iterations)
     check_writable(run_dir)
     if args.texture:
         check_mesh_options(run_dir / "mesh.glb", True, args.texture_size, args.target_faces)
@@ -205,6 +202,7 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         cfg.downscale = args.downscale
         if args.iterations is not None:
             cfg.schedule.iterations = args.iterations
+            cfg.budget_minutes = None  # --iterations N: N steps, whatever --set said
         elif args.minutes is not None:
             cfg.budget_minutes = args.minutes
         if args.device:

@@ -199,5 +199,13 @@ def check(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def check_length(minutes: float | None, iterations: int | None) -> None:
+    """The ``--minutes`` and ``--iterations`` of fit and demo: positive and finite."""
+    if minutes is not None and not 0 < minutes < 1e6:
+        raise NeuralsurfError(f"--minutes must be positive and finite, got {minutes}")
+    if iterations is not None and not 0 < iterations <= 10**8:
+        raise NeuralsurfError(f"--iterations must be between 1 and 10^8, got {iterations}")
+
+
 def save_json(cfg: TrainConfig) -> str:
     return json.dumps(to_dict(cfg), indent=2)
