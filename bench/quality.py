@@ -4,7 +4,9 @@
         [--preset neuralangelo-fast] [--minutes 15] [--points 5,10,15] [--resolution 256] \
         [--set key=value ...] [--output RUN] [--json out.json]
 
-Runs ``neuralsurf fit`` with snapshots at the given minutes of training time, then extracts a
+Runs ``neuralsurf fit --minutes M`` (the schedule laid over the budget; ``--iterations N``
+for a fixed-step schedule stopped at the budget) with snapshots at the given minutes of
+training time (points of that run, whose schedule is unfinished at them), then extracts a
 mesh from every snapshot (and from the final checkpoint) and measures it against
 ``DATA/gt_mesh.ply``: Chamfer (mean of accuracy and completeness, world units) and F-score
 at ``--tau``, for the mesh ``neuralsurf mesh`` writes (cropped to the bounding sphere) and
@@ -60,7 +62,8 @@ def main() -> None:
     p.add_argument("--gt", help="ground-truth mesh (default DATA/gt_mesh.ply)")
     p.add_argument("--downscale", type=int, default=2)
     p.add_argument("--preset", default="neuralangelo-fast")
-    p.add_argument("--minutes", type=float, default=15.0)
+    p.add_argument("--minutes", type=float, default=15.0, help="the budget the schedule fills")
+    p.add_argument("--iterations", type=int, help="fixed-step schedule, stopped at --minutes")
     p.add_argument("--points", default="5,10,15", help="minutes of training time to measure")
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--tau", type=float, default=0.01)
@@ -77,6 +80,8 @@ def main() -> None:
     cmd = [sys.executable, "-m", "neuralsurf", "fit", args.data, "-o", str(run_dir)]
     cmd += ["--downscale", str(args.downscale), "--preset", args.preset]
     cmd += ["--minutes", f"{args.minutes:g}", "--no-mesh"]
+    if args.iterations:
+        cmd += ["--iterations", str(args.iterations)]
     cmd += ["--set", f"snapshot_minutes={snapshots}"]
     for s in args.set:
         cmd += ["--set", s]

@@ -37,6 +37,8 @@ def main() -> None:
     use_cpu_settings()  # what the neuralsurf command applies
     cfg = apply_overrides(preset(args.preset), args.set)
     cfg.downscale = args.downscale
+    # The grid starts pruning within the warm-up, as it did before it had a warm-up of its own.
+    cfg.sampling.occupancy_warmup = min(cfg.sampling.occupancy_warmup, args.warmup // 2)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, DataSpec(args.data), Path(tmp) / "run")
         for _ in range(args.warmup):
