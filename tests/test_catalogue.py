@@ -412,6 +412,10 @@ CASES: dict[str, Case] = {
     "fit: negative image height in transforms.json": Case(
         fit_on(lambda root: capture(root, h=-3)), ("transforms.json", "'h'", "got -3")
     ),
+    "fit: a fisheye transforms.json": Case(
+        fit_on(lambda root: capture(root, camera_model="OPENCV_FISHEYE", k1=0.1, k2=0.01)),
+        ("transforms.json", "OPENCV_FISHEYE", "undistort"),
+    ),
     "fit: a 2^40 hash table": Case(
         lambda tmp, run: fit(tmp, SCENE, "--set", "model.sdf.grid.log2_table=40"),
         ("model.sdf.grid.log2_table", "got 40"),

@@ -163,6 +163,7 @@ def load(path: Path) -> Capture:
                 raise NeuralsurfError(
                     f"{where(file)}: {label} needs a 4x4 'transform_matrix', got shape {m.shape}"
                 )
+            _camera_model(frame.get("camera_model", data.get("camera_model")), file, label)
             K, w, h, dist = _intrinsics(data, frame, f"{where(file)}: {label}", image_path)
             sizes.add((w, h))
             names.append(
@@ -206,6 +207,21 @@ def load(path: Path) -> Capture:
         frame_labels=labels,
         notes=sorted(set(notes)),
         region=region,
+    )
+
+
+# nerfstudio's camera_model values whose k1..k4, p1, p2 are the radial-tangential (OpenCV)
+# distortion that ray generation models; a fisheye's k1..k4 mean something else entirely.
+PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIAL")
+
+
+def _camera_model(model, file: Path, label: str) -> None:
+    if model is None or model in PINHOLE_MODELS:
+        return
+    raise NeuralsurfError(
+        f"{where(file)}: {label} has camera_model {model!r}, which neuralsurf cannot trace rays "
+        f"for (it models {', '.join(PINHOLE_MODELS)}): undistort the images to a pinhole "
+        "camera first (e.g. with 'neuralsurf process' on the photos)"
     )
 
 
