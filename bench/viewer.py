@@ -4,12 +4,15 @@
         --downscale 4 --steps 400 --view RUN [--screenshot docs/viewer.png] [--json out.json]
 
 Training (``neuralsurf fit``, default preset, no validation renders or checkpoints so that
-only the viewer differs) runs three times: without a viewer; with ``--viewer`` and a browser
+only the viewer differs) runs without a viewer; with ``--viewer`` and a browser
 whose camera stays still; with the browser's camera orbiting the whole time (mouse drags).
 Its it/s is the wall-clock rate of the steps after ``--measure-from`` (from ``log.jsonl``,
 whose windows include the time the viewer takes between steps). The browser is headless
 chromium on the same machine, so its own CPU time (reported) competes with training too;
 over an SSH tunnel it runs on the user's machine instead.
+
+``-nice``: the same with the browser at the lowest CPU priority (nice 19), which approximates
+a browser on another machine.
 
 Then ``neuralsurf view RUN``: seconds from opening the page to the render on screen (the
 centre of the view is no longer the empty background), and the server's own count from
@@ -95,8 +98,17 @@ def chromium_cpu_s() -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def open_page(pw, url: str, size=(1280, 800)):
-    browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+def nice_chromium(folder: Path) -> str:
+    """A chromium that runs at the lowest CPU priority: it gets only the time training leaves,
+    about as if it ran on another machine (the SSH-tunnel case)."""
+    path = folder / "chromium-nice"
+    path.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMIUM} "$@"\n')
+    path.chmod(0o755)
+    return str(path)
+
+
+def open_page(pw, url: str, size=(1280, 800), executable: str = CHROMIUM):
+    browser = pw.chromium.launch(executable_path=executable, args=ARGS)
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(url)
     page.wait_for_selector("canvas", timeout=60_000)
@@ -137,7 +149,9 @@ def fit(args, condition: str, out: Path) -> dict:
         proc = Proc([*cmd, "--viewer", "--port", "0"])
         url = proc.wait_for(r"viewer: (http://\S+)").group(1)
         with sync_playwright() as pw:
-            browser, page = open_page(pw, url, (1024, 700))
+            nice = condition.endswith("-nice")
+            exe = nice_chromium(out.parent) if nice else CHROMIUM
+            browser, page = open_page(pw, url, (1024, 700), exe)
             close_notice(page)
             first = proc.wait_for(r"first image sent to a browser ([\d.]+) s")
             result["first_image_s_while_training"] = float(first.group(1))
@@ -146,7 +160,7 @@ def fit(args, condition: str, out: Path) -> dict:
             time.sleep(2.0)
             # Measure from the browser's first image on (and not before --measure-from).
             result["from_step"] = max(args.measure_from, last_step(out) + 10)
-            if condition == "moving":
+            if condition.startswith("moving"):
                 box = page.locator("canvas").first.bounding_box()
                 cx, cy = box["x"] + box["width"] * 0.35, box["y"] + box["height"] * 0.5
                 page.mouse.move(cx + 100, cy)
@@ -229,7 +243,10 @@ def main() -> None:
     p.add_argument("--measure-from", type=int, default=100)
     p.add_argument("--set", action="append", default=[])
     p.add_argument(
-        "--conditions", default="none,idle,moving", help="comma-separated: none, idle, moving"
+        "--conditions",
+        default="none,idle,moving,idle-nice,moving-nice",
+        help="comma-separated: none, idle, moving, and idle-nice, moving-nice (the browser at "
+        "nice 19)",
     )
     p.add_argument("--view", help="a finished run for the time to first image")
     p.add_argument("--screenshot", help="write a screenshot of the view there")

@@ -365,12 +365,15 @@ class Viewer:
                 return self._render(cv, key, 0)
             n = len(self.sizes())
             if cv.model_version != self.model_version:
-                return self._render(cv, key, max(cv.level, 0))
+                return self._render(cv, key, max(cv.level, 0), partial=False)
             if cv.level < n - 1 and now - cv.moved_at >= STILL_S:
                 return self._render(cv, key, cv.level + 1)
         return False
 
-    def _render(self, cv: ClientView, key: tuple, level: int) -> bool:
+    def _render(self, cv: ClientView, key: tuple, level: int, partial: bool = True) -> bool:
+        """Render ``level`` for a browser; ``partial``: send the image while it is painted
+        (not for new weights seen from the same place: every image sent redraws the page,
+        which costs the browser, and the old image is still right there)."""
         cam = self.camera_of(cv.client)
         side = self.sizes()[level]
         K, w, h = view_intrinsics(cam.fov_y, cam.aspect, side)
@@ -389,7 +392,7 @@ class Viewer:
         def on_strip(s: Strip) -> None:
             image[s.row0 : s.row1], depth[s.row0 : s.row1] = s.image, s.depth
             self.stats.strips += 1
-            if time.perf_counter() - pushed[0] >= PUSH_EVERY_S:
+            if partial and time.perf_counter() - pushed[0] >= PUSH_EVERY_S:
                 self._push(cv, image, depth)
                 pushed[0] = time.perf_counter()
 

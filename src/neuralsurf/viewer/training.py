@@ -21,8 +21,10 @@ from neuralsurf.viewer.app import Viewer
 from neuralsurf.viewer.gate import StepGate
 from neuralsurf.viewer.render import ModelView
 
-REFRESH_S = 2.0  # the render shows newer weights at most this often
-GUI_EVERY_S = 1.0  # status text and curves are sent at most this often (each redraws the page)
+REFRESH_S = 3.0  # the render shows newer weights at most this often
+# Status text and curves are sent at most this often: each update redraws the page, which on
+# a browser without a GPU (software WebGL) costs a fair share of a core.
+GUI_EVERY_S = 2.0
 MAX_POINTS = 2000  # points per curve (older ones thinned out)
 
 
