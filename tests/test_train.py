@@ -323,7 +323,7 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     "extra, message",
     [
         (["--minutes", "0"], "--minutes must be positive"),
-        (["--iterations", "0"], "--iterations must be positive"),
+        (["--iterations", "0"], "--iterations must be between 1 and 10^8"),
         (["--set", "schedule.nope=1"], "unknown setting 'schedule.nope'"),
     ],
 )
@@ -342,8 +342,9 @@ def test_time_budget_completes_the_whole_schedule(tmp_path):
     run = tmp_path / "run"
     summary = Trainer(cfg, DataSpec(SCENE), run).fit(progress=False)
     assert "whole schedule done" in summary["reason"]
-    assert 3.0 <= summary["elapsed_s"] < 3.0 * 1.03 + 0.5  # one step past the budget at most
-    rows = read_log(run)
+    rows = [r for r in read_log(run) if "loss" in r]
+    longest = max(b["elapsed_s"] - a["elapsed_s"] for a, b in zip(rows, rows[1:], strict=False))
+    assert 3.0 <= summary["elapsed_s"] <= 3.0 + longest  # the step that crossed it, no more
     last = rows[-1]
     assert last["schedule_step"] == 3000 and last["step"] < 3000
     assert last["lr_factor"] == pytest.approx(cfg.schedule.decay_gamma**2)

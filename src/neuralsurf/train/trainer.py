@@ -173,10 +173,18 @@ class Trainer:
             torch.set_num_threads(max(1, threads_default() // self.group.local_world))
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
+        self.val_scene: Scene | None = None
         try:
             self.val_scene = data.load("test", cfg.downscale)
-        except NeuralsurfError:
-            self.val_scene = None
+        except NeuralsurfError as exc:
+            # No held-out split is normal (validation then shows a training view); a held-out
+            # image that cannot be read is not, and silently validating on training views
+            # would hide it.
+            if "split has no views" not in str(exc) and self.group.main:
+                tqdm.write(
+                    f"warning: no held-out validation (validating on a training view): {exc}",
+                    file=sys.stderr,
+                )
         check_fits(cfg, self.val_scene or self.scene)
         self.fingerprint = fingerprint(self.scene)
         if state is not None and state.get("fingerprint") not in (None, self.fingerprint):
@@ -401,21 +409,22 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
         else:
             self.optimizer.step()
-        mse = ((out.rgb.detach() - target) ** 2).mean().item()
+        # Tensors stay on the device: converting them (a host sync each) waits for the steps
+        # that are logged (:func:`scalars`).
         return {
-            "loss": loss.item(),
-            "rgb_l1": l_rgb.item(),
-            "eikonal": l_eik.item(),
-            "curvature": l_curv.item(),
-            "mask": l_mask.item(),
-            "psnr": -10.0 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan"),
+            "loss": loss.detach(),
+            "rgb_l1": l_rgb.detach(),
+            "eikonal": l_eik.detach(),
+            "curvature": l_curv.detach(),
+            "mask": l_mask.detach(),
+            "mse": ((out.rgb.detach() - target) ** 2).mean(),
             "lr": lr,
-            "inv_s": self.model.inv_s().item(),
+            "inv_s": self.model.inv_s().detach(),
             "active_levels": values.active_levels,
             "eps": values.eps,
             "curvature_weight": values.curvature_weight,
             "cos_anneal": values.cos_anneal,
-            "occupancy": 1.0 if occupancy is None else occupancy.fraction(),
+            "occupancy": 1.0 if occupancy is None else occupancy.occupied.float().mean(),
             "sampled_rays": float(out.ray_index.numel()),
             "fault": float(fault),
         }
@@ -630,6 +639,7 @@ class Trainer:
                         log({"step": self.step, "warning": warning})
                         tqdm.write(f"warning: {warning}", file=sys.stderr)
                 if self.step % cfg.log_every == 0 or self.step == 1:
+                    metrics = scalars(metrics)
                     now = time.perf_counter()
                     metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
                     metrics["rays_per_s"] = metrics["it_per_s"] * cfg.rays_per_step
@@ -682,6 +692,14 @@ class Trainer:
             "last": last,
             "interrupted": self._stop_signal is not None,
         }
+
+
+def scalars(metrics: dict) -> dict[str, float]:
+    """A step's metrics as numbers for the log, with the batch PSNR from its MSE."""
+    out = {k: float(v) for k, v in metrics.items() if k != "mse"}
+    mse = float(metrics["mse"])
+    out["psnr"] = -10.0 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan")
+    return out
 
 
 def check_fits(cfg: TrainConfig, scene: Scene) -> None:
