@@ -102,21 +102,6 @@ def scene_filter(data: str) -> Callable[[np.ndarray], np.ndarray]:
     return keep
 
 
-def image_metrics(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float | None]:
-    """Mean PSNR, SSIM and LPIPS (None without the ``lpips`` package) over (rendered, ground
-    truth) pairs of (H, W, 3) images in [0, 1]. The hook for ``eval --images``, to be wired to
-    a trained run's test renders."""
-    if not pairs:
-        raise NeuralsurfError("no images to evaluate")
-    lp = [lpips_or_none(a, b) for a, b in pairs]
-    return {
-        "psnr": float(np.mean([psnr(a, b) for a, b in pairs])),
-        "ssim": float(np.mean([ssim(a, b) for a, b in pairs])),
-        "lpips": None if any(v is None for v in lp) else float(np.mean(lp)),
-        "n_images": len(pairs),
-    }
-
-
 def format_table(m: GeometryMetrics) -> str:
     far = "" if m.max_dist is None else f", distances > {m.max_dist:g} left out"
     rows = [
@@ -154,7 +139,7 @@ def run_images(args: argparse.Namespace) -> int:
     n = len(scene) if args.max_views <= 0 else min(args.max_views, len(scene))
     occ = r.occupancy()
     chunks = Chunks(r.cfg.render_chunk, "rays")
-    rows, pairs = [], []
+    rows = []
     for i in range(n):
         dist = None if scene.distortion is None else scene.distortion[i]
         img = render_camera(
@@ -168,7 +153,6 @@ def run_images(args: argparse.Namespace) -> int:
             chunks=chunks,
         )
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
-        pairs.append((pred, gt))
         lp = lpips_or_none(pred, gt)
         rows.append(
             {
@@ -183,7 +167,13 @@ def run_images(args: argparse.Namespace) -> int:
             f"{rows[-1]['ssim']:.4f}" + ("" if lp is None else f"   LPIPS {lp:.4f}"),
             flush=True,
         )
-    mean = image_metrics(pairs)
+    lpips_all = [row["lpips"] for row in rows]
+    mean = {
+        "psnr": float(np.mean([row["psnr"] for row in rows])),
+        "ssim": float(np.mean([row["ssim"] for row in rows])),
+        "lpips": None if None in lpips_all else float(np.mean(lpips_all)),
+        "n_images": n,
+    }
     print(
         f"{'mean of ' + str(n) + ' views':<24} PSNR {mean['psnr']:6.2f} dB   SSIM "
         f"{mean['ssim']:.4f}"

@@ -178,15 +178,20 @@ def run(args: argparse.Namespace) -> int:
         K[:2] /= ds
         w, h = scaled_size(train.width, train.height, ds)
         check_writable(out)
-        videos = {"rgb": [], "normal": []}
+        videos: dict[str, list] = {name: [] for name in what}
         occ = r.occupancy()
         for k, c2w in enumerate(orbit_cameras(train.c2w, args.orbit)):
             img = render_camera(r, K, c2w, w, h, occupancy=occ, chunks=chunks)
-            rgb, shade = to_uint8(img.rgb), to_uint8(shaded_normals(img, c2w))
-            save_png(rgb, out / f"orbit_{k:04d}_rgb.png")
-            save_png(shade, out / f"orbit_{k:04d}_normal.png")
-            videos["rgb"].append(rgb)
-            videos["normal"].append(shade)
+            for name in what:
+                match name:
+                    case "rgb":
+                        frame = to_uint8(img.rgb)
+                    case "normal":
+                        frame = to_uint8(shaded_normals(img, c2w))
+                    case _:
+                        frame = to_uint8(depth_to_image(img.depth, img.opacity))
+                save_png(frame, out / f"orbit_{k:04d}_{name}.png")
+                videos[name].append(frame)
             print(f"orbit view {k + 1}/{args.orbit}", flush=True)
         for name, frames in videos.items():
             print(f"wrote {write_video(frames, out / f'orbit_{name}')}")

@@ -1,0 +1,38 @@
+"""What render and eval write from a trained run (tiny synthetic run)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from test_train import tiny_config
+
+from neuralsurf.cli import main
+from neuralsurf.train.trainer import DataSpec, Trainer
+
+SCENE = "synthetic:torus?views=9&size=16"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("trained") / "run"
+    Trainer(tiny_config(3), DataSpec(SCENE), folder).fit(progress=False)
+    return folder
+
+
+def test_render_orbit_writes_what_was_asked_for(run, tmp_path):
+    out = tmp_path / "orbit"
+    assert main(["render", str(run), "--orbit", "2", "--what", "depth", "-o", str(out)]) == 0
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs == ["orbit_0000_depth.png", "orbit_0001_depth.png"]  # it wrote rgb + normal
+    assert [p.stem for p in out.glob("orbit_*") if p.suffix != ".png"] == ["orbit_depth"]
+
+
+def test_eval_images_scores_each_view_once(run, monkeypatch):
+    import neuralsurf.commands.eval as eval_command
+
+    calls = []
+    real = eval_command.psnr
+    monkeypatch.setattr(eval_command, "psnr", lambda a, b: calls.append(1) or real(a, b))
+    assert main(["eval", str(run), "--images", "--max-views", "2"]) == 0
+    assert len(calls) == 2  # it was 4: once per view, then again for the mean
