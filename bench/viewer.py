@@ -214,10 +214,14 @@ def view(args) -> dict:
             while time.perf_counter() - t0 < 120:
                 page.screenshot(path=str(shot))
                 img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
-                # The middle of the 3D view (left of the panel), where the object is.
+                # The middle of the 3D view (left of the panel), where the object is: before
+                # the render it is white page with at most the sphere's light-blue and the
+                # frustums' orange lines; dark grey pixels are the render (of spot's patches,
+                # of the tiny torus).
                 h, w = img.shape[:2]
-                patch = img[h // 2 - 30 : h // 2 + 30, int(w * 0.33) - 30 : int(w * 0.33) + 30]
-                if (np.abs(patch - 255).max(-1) > 30).mean() > 0.3:
+                y, x = h // 2, int(w * 0.37)
+                patch = img[y - 40 : y + 40, x - 40 : x + 40]
+                if (patch.max(-1) < 110).mean() > 0.02:
                     break
                 time.sleep(0.1)
             result["page_to_first_render_s"] = time.perf_counter() - t0

@@ -351,17 +351,24 @@ def scene_area(img: np.ndarray) -> np.ndarray:
     return img[:, : int(img.shape[1] * 0.6)]
 
 
-def check_render_and_frustums(page, tmp: Path) -> tuple[np.ndarray, np.ndarray]:
+def check_render_and_frustums(page, tmp: Path) -> None:
+    """The render covers part of the view (it is there with "Show render" and gone without),
+    and, seen from further out, the ring of 8 cameras is drawn."""
     with_render = settled(page, tmp / "with_render.png")
     page.get_by_label("Show render").click()
     without = settled(page, tmp / "without_render.png")
     a, b = scene_area(with_render), scene_area(without)
     changed = np.abs(a - b).max(-1) > 40
-    # The tiny model's blob covers well over 1 % of the view (about 5 % at this camera).
+    # The tiny model's blob covers well over 1 % of the view (about 10 % at this camera).
     assert changed.mean() > 0.01, f"the render covers only {changed.mean():.2%} of the view"
-    orange = np.abs(b - FRUSTUM).max(-1) < 60
+    box = page.locator("canvas").first.bounding_box()
+    page.mouse.move(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.5)
+    for _ in range(6):
+        page.mouse.wheel(0, 400)  # zoom out
+        time.sleep(0.2)
+    far = scene_area(settled(page, tmp / "from_further_out.png"))
+    orange = np.abs(far - FRUSTUM).max(-1) < 60
     assert orange.sum() > 300, f"frustum lines: {orange.sum()} pixels"
-    return with_render, without
 
 
 def test_view_shows_the_render_and_the_cameras_in_a_browser(tiny_run, browser, tmp_path):

@@ -74,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
     )
     announce(viewer)
     viewer.set_status(source.status())
-    # SIGTERM stops the viewer the way Ctrl-C does.
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # Ctrl-C and SIGTERM stop the viewer, even where SIGINT came in ignored (a background
+    # job of a non-interactive shell).
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.default_int_handler)
     ckpt = run_dir / CHECKPOINT
     stamp = _stamp(ckpt)
     meshed = False

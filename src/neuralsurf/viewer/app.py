@@ -86,21 +86,21 @@ class CameraState:
 def home_camera(
     centres: np.ndarray, target: np.ndarray, up: np.ndarray, fov_y: float
 ) -> CameraState:
-    """Where a browser starts: above camera 0's side of the scene (40 degrees higher than
-    it), twice as far from the target as the median camera, looking at the target, so that
-    the object is in the middle and the cameras around it are in view (from camera 0's own
-    place, its frustum would be in the way)."""
+    """Where a browser starts: on camera 0's side, 20 degrees higher, 0.85 of its distance
+    from the target, looking at the target with at least 60 degrees of view. Just inside the
+    ring or dome of cameras nothing stands between the viewer and the object, and the
+    cameras of the far side are in view around it; from further out, the near cameras'
+    frustums would cover it."""
     d = centres[0] - target
     flat = d - (d @ up) * up
     flat = flat / max(np.linalg.norm(flat), 1e-9)
     elev = np.arcsin(np.clip(d @ up / max(np.linalg.norm(d), 1e-9), -1, 1))
-    elev = min(elev + np.radians(40), np.radians(75))
-    dist = 2.0 * float(np.median(np.linalg.norm(centres - target, axis=1)))
-    pos = target + dist * (np.cos(elev) * flat + np.sin(elev) * up)
+    elev = min(elev + np.radians(20), np.radians(75))
+    pos = target + 0.85 * np.linalg.norm(d) * (np.cos(elev) * flat + np.sin(elev) * up)
     z = (target - pos) / np.linalg.norm(target - pos)
     x = np.cross(z, up)
     x /= np.linalg.norm(x)
-    return CameraState(np.stack([x, np.cross(z, x), z], 1), pos, fov_y, 1.0)
+    return CameraState(np.stack([x, np.cross(z, x), z], 1), pos, max(fov_y, np.radians(60)), 1.0)
 
 
 @dataclass
@@ -207,7 +207,7 @@ class Viewer:
         fy = float(scene.K[0, 1, 1])
         fov = 2 * math.atan(scene.height / 2 / fy)
         centres = np.stack([p for _, p in c2w])
-        size = 0.12 * float(np.median(np.linalg.norm(centres - self.sim.translation, axis=1)))
+        size = 0.08 * float(np.median(np.linalg.norm(centres - self.sim.translation, axis=1)))
         for i, (rot, pos) in enumerate(c2w):
             f = s.add_camera_frustum(
                 f"/cameras/{i:04d}",
