@@ -1,20 +1,51 @@
-"""Atomic checkpoints: write to a temporary file in the same folder, fsync, then rename.
+"""Checkpoints: their layout, the random-number state they keep, and atomic writes.
 
-A reader never sees a torn file: either the previous checkpoint or the new one exists under
-the final name. Loading checks that the checkpoint belongs to a compatible configuration.
+A checkpoint is a dict: ``model`` and ``optimizer`` state dicts, ``step``, ``schedule_step``
+(where the schedules are: a time-budget run's fraction of ``schedule.iterations``),
+``elapsed`` (training seconds), ``lr_scale`` and ``rollbacks`` (fault roll-backs), ``world``
+(processes), ``config`` (the :class:`TrainConfig` as a dict), ``data`` (the
+:class:`DataSpec`), ``fingerprint`` (of the capture), ``scene`` (``n_images``, ``background``,
+``background_color``, ``to_world``), ``occupancy`` (the grid's cells) and ``rng``
+(:func:`rng_state`). The trainer writes it; :mod:`neuralsurf.train.run` reads what a finished
+run needs (config, data, scene, model, step, schedule_step).
+
+Writes go to a temporary file in the same folder, fsync, then rename: a reader never sees a
+torn file, either the previous checkpoint or the new one exists under the final name.
 """
 
 from __future__ import annotations
 
+import random
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401 - re-exported
 from neuralsurf.errors import NeuralsurfError, where
 
 CHECKPOINT = "checkpoint.pt"
+
+
+def rng_state(generator: torch.Generator) -> dict[str, Any]:
+    """Every random-number generator's state, for an exact resume."""
+    return {
+        "torch": torch.get_rng_state(),
+        "generator": generator.get_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
+
+
+def restore_rng(rng: dict[str, Any], generator: torch.Generator) -> None:
+    torch.set_rng_state(rng["torch"])
+    generator.set_state(rng["generator"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+    if rng.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:

@@ -8,20 +8,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuralsurf.data.spec import DataSpec
+from neuralsurf.device import pick_device
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
 from neuralsurf.train.config import TrainConfig, check, from_dict
+from neuralsurf.train.field_state import build_model, field_state, resolutions_of
 from neuralsurf.train.schedules import growth_of, step_values
-from neuralsurf.train.trainer import (
-    DataSpec,
-    build_model,
-    field_state,
-    pick_device,
-    resolutions_of,
-)
 
 
 @dataclass

@@ -13,7 +13,6 @@ step's rays and rank 0 alone writes files (:mod:`neuralsurf.distributed`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -22,7 +21,6 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +29,9 @@ from tqdm import tqdm
 
 from neuralsurf import distributed
 from neuralsurf.atomic import atomic_write_bytes, problem
-from neuralsurf.data.load import load_scene
 from neuralsurf.data.scene import Scene
+from neuralsurf.data.spec import DataSpec, fingerprint
+from neuralsurf.device import pick_device
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
@@ -43,92 +42,19 @@ from neuralsurf.train.checkpoint import (
     CHECKPOINT,
     atomic_write_text,
     load_checkpoint,
+    restore_rng,
+    rng_state,
     save_checkpoint,
 )
 from neuralsurf.train.config import TrainConfig, check, from_dict, save_json, to_dict
-from neuralsurf.train.schedules import StepValues, growth_of, step_values
+from neuralsurf.train.field_state import (
+    build_model,
+    field_state,
+    resolutions_of,
+    use_background,
+)
+from neuralsurf.train.schedules import growth_of, step_values
 from neuralsurf.train.watch import SurfaceWatch
-
-
-@dataclass
-class DataSpec:
-    """Where the training data comes from (stored in the checkpoint for later commands)."""
-
-    path: str
-    format: str = "auto"
-    holdout_every: int = 8
-    center: tuple[float, float, float] | None = None
-    radius: float | None = None
-
-    def __post_init__(self) -> None:
-        # Absolute, so that a run resumed (or meshed, rendered) from another working folder
-        # reads the same capture, not whatever lies at the same relative path there.
-        if not self.path.startswith("synthetic:") and self.path:
-            self.path = str(Path(self.path).expanduser().absolute())
-
-    def load(self, split: str, downscale: int) -> Scene:
-        return load_scene(
-            self.path,
-            split=split,
-            downscale=downscale,
-            format=self.format,
-            holdout_every=self.holdout_every,
-            center=self.center,
-            radius=self.radius,
-        )
-
-
-def fingerprint(scene: Scene) -> str:
-    """A hash of what a run learns from: image names, size, cameras and the normalised frame.
-    A resumed run refuses a capture whose fingerprint changed."""
-    h = hashlib.sha256()
-    h.update(json.dumps([scene.image_names, scene.width, scene.height]).encode())
-    for t in (scene.K, scene.c2w, scene.to_world):
-        h.update(np.round(t.double().numpy(), 6).tobytes())
-    return h.hexdigest()[:16]
-
-
-def pick_device(name: str, index: int = 0) -> torch.device:
-    """``auto``: cuda when available; ``index``: the GPU of this process (torchrun's
-    LOCAL_RANK)."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise NeuralsurfError("--device cuda was asked for but no CUDA device is available")
-    return torch.device("cuda", index) if name == "cuda" else torch.device(name)
-
-
-def use_background(cfg: TrainConfig, scene: Scene) -> bool:
-    """The background network is on unless the background is known or masks are used."""
-    if cfg.model.background.enabled is not None:
-        return cfg.model.background.enabled
-    return scene.background is None and cfg.schedule.mask_weight == 0
-
-
-def level_mask(model: NeuralSurface, active: int) -> torch.Tensor | None:
-    grid = model.sdf.grid
-    if grid is None:
-        return None
-    mask = torch.zeros(grid.cfg.levels, device=grid.table.device)
-    mask[:active] = 1.0
-    return mask
-
-
-def resolutions_of(model: NeuralSurface) -> list[int]:
-    return [] if model.sdf.grid is None else model.sdf.grid.resolutions.tolist()
-
-
-def field_state(model: NeuralSurface, cfg: TrainConfig, values: StepValues) -> FieldState:
-    return FieldState(
-        level_mask(model, values.active_levels),
-        values.eps,
-        values.cos_anneal,
-        cfg.schedule.gradient,
-    )
-
-
-def build_model(cfg: TrainConfig, n_images: int, background: bool) -> NeuralSurface:
-    return NeuralSurface(cfg.model, n_images=n_images, background=background)
 
 
 class RayRenderer(torch.nn.Module):
@@ -270,13 +196,7 @@ class Trainer:
                 "to_world": self.scene.to_world.tolist(),
             },
             "occupancy": None if self.occupancy is None else self.occupancy.occupied.cpu(),
-            "rng": {
-                "torch": torch.get_rng_state(),
-                "generator": self.generator.get_state(),
-                "numpy": np.random.get_state(),
-                "python": random.getstate(),
-                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            },
+            "rng": rng_state(self.generator),
         }
 
     def _load_weights(self, state: dict) -> None:
@@ -303,13 +223,7 @@ class Trainer:
         self.elapsed = float(state["elapsed"])
         self.lr_scale = float(state.get("lr_scale", 1.0))
         self.rollbacks = int(state.get("rollbacks", 0))
-        rng = state["rng"]
-        torch.set_rng_state(rng["torch"])
-        self.generator.set_state(rng["generator"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["python"])
-        if rng.get("cuda") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
+        restore_rng(state["rng"], self.generator)
 
     def save(self) -> None:
         if self.group.main:
