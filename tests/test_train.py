@@ -379,3 +379,13 @@ def test_an_empty_occupancy_grid_cannot_freeze_the_surface(tmp_path, explore):
     else:
         assert rows[0]["occupancy"] == 0.0 and all(r["sampled_rays"] > 0 for r in rows)
         assert rows[-1]["occupancy"] > 0.0, [r["occupancy"] for r in rows[::10]]
+
+
+def test_list_settings_names_every_setting_with_its_doc(capsys):
+    assert main(["fit", "--list-settings", "--preset", "neuralangelo"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [line.split(" = ", 1)[0] for line in lines]
+    assert len(names) == len(set(names)) >= 60
+    assert "model.sdf.grid.log2_table = 22 (in [4, 24]): " in "\n".join(lines)
+    undocumented = [line for line in lines if line.endswith(": ")]
+    assert not undocumented, undocumented

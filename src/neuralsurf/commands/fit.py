@@ -21,7 +21,7 @@ from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import save_mesh
 from neuralsurf.report import write_report
-from neuralsurf.train.config import apply_overrides, check_length
+from neuralsurf.train.config import apply_overrides, check_length, describe_settings
 from neuralsurf.train.presets import PRESETS, preset
 from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
@@ -40,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         nargs="?",
         help="capture folder, transforms .json, or synthetic:NAME (not needed with --resume)",
     )
-    p.add_argument("--output", "-o", required=True, help="run folder")
+    p.add_argument("--output", "-o", help="run folder (required, except with --list-settings)")
     p.add_argument(
         "--preset",
         default="neuralangelo-fast",
@@ -70,6 +70,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(see RUN/config.json for the names)",
     )
     p.add_argument("--no-mesh", action="store_true", help="do not write RUN/mesh.ply at the end")
+    p.add_argument(
+        "--list-settings",
+        action="store_true",
+        help="print every setting of --preset that --set can change (name, value, range, "
+        "what it does) and exit",
+    )
     p.add_argument(
         "--texture",
         action="store_true",
@@ -127,6 +133,11 @@ def launch(nproc: int, argv: list[str]) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.list_settings:
+        print("\n".join(describe_settings(apply_overrides(preset(args.preset), args.set))))
+        return 0
+    if not args.output:
+        raise NeuralsurfError("fit needs --output RUN, the run folder to write")
     if args.nproc < 1 or args.nproc > 1024:
         raise NeuralsurfError(f"--nproc must be between 1 and 1024, got {args.nproc}")
     check_viewer_options(args)

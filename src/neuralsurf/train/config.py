@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import json
+import textwrap
 import types
 import typing
 from dataclasses import dataclass, field
@@ -205,6 +208,38 @@ def check_length(minutes: float | None, iterations: int | None) -> None:
         raise NeuralsurfError(f"--minutes must be positive and finite, got {minutes}")
     if iterations is not None and not 0 < iterations <= 10**8:
         raise NeuralsurfError(f"--iterations must be between 1 and 10^8, got {iterations}")
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass (the string literal that follows it)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def describe_settings(cfg: Any, prefix: str = "") -> list[str]:
+    """One line per setting of ``cfg`` (a preset): name, value, range, and its docstring."""
+    lines = []
+    docs = _field_docs(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            lines += describe_settings(value, f"{prefix}{f.name}.")
+            continue
+        bounds = f.metadata.get("bounds")
+        rng = f" ({bounds.describe()})" if bounds is not None else ""
+        lines.append(f"{prefix}{f.name} = {json.dumps(value)}{rng}: {docs.get(f.name, '')}")
+    return lines
 
 
 def save_json(cfg: TrainConfig) -> str:

@@ -32,7 +32,10 @@ def neuralangelo() -> TrainConfig:
         preset="neuralangelo",
         model=ModelConfig(
             sdf=SDFConfig(
-                grid=HashGridConfig(16, 8, 22, 32, 2048), hidden=256, layers=1, feature_dim=256
+                grid=HashGridConfig(levels=16, features=8, log2_table=22, min_res=32, max_res=2048),
+                hidden=256,
+                layers=1,
+                feature_dim=256,
             ),
             color=ColorConfig(hidden=256, layers=4, sh_degree=3, appearance_dim=8),
             background=BackgroundConfig(samples=32, hidden=256, layers=8),
@@ -58,7 +61,10 @@ def neuralangelo_fast() -> TrainConfig:
         preset="neuralangelo-fast",
         model=ModelConfig(
             sdf=SDFConfig(
-                grid=HashGridConfig(12, 2, 19, 16, 512), hidden=64, layers=1, feature_dim=64
+                grid=HashGridConfig(levels=12, features=2, log2_table=19, min_res=16, max_res=512),
+                hidden=64,
+                layers=1,
+                feature_dim=64,
             ),
             color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
             background=BackgroundConfig(samples=16, hidden=64, layers=3, freqs=6),
