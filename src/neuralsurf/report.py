@@ -14,7 +14,6 @@ import numpy as np
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
 from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
-from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
 
 METRICS_GLOB = "metrics_*.json"
 
@@ -190,16 +189,6 @@ def write_report(run_dir: Path) -> Path:
             "|---|---|---|---|---|---|",
             f"| {mesh['file']} | {mesh['vertices']} | {mesh['faces']} | {mesh['watertight']} "
             f"| {mesh['components']} | {' x '.join(f'{v:.3g}' for v in mesh['extent'])} |",
-            "",
-        ]
-    if (run_dir / TEXTURE_PREVIEW).is_file():
-        lines += [
-            "## Textured mesh",
-            "",
-            "held-out photo | `mesh.glb` drawn from its camera (z-buffer, bilinear texture, "
-            "no lighting)",
-            "",
-            f"![textured mesh]({TEXTURE_PREVIEW})",
             "",
         ]
     if (run_dir / TEXTURE_PREVIEW).is_file():
