@@ -87,27 +87,35 @@ def world_cameras(scene, to_world: np.ndarray) -> list[np.ndarray]:
 
 
 class GLRenderer:
-    """pyrender on OSMesa: unlit renders of a trimesh geometry at pinhole cameras."""
+    """pyrender on OSMesa: unlit renders of a trimesh geometry at pinhole cameras,
+    anti-aliased by drawing ``supersample`` times larger and averaging blocks (the photos are
+    anti-aliased renders; OSMesa draws without multisampling, and jagged silhouettes would be
+    counted against the texture)."""
 
-    def __init__(self, width: int, height: int):
+    def __init__(self, width: int, height: int, supersample: int = 4):
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
         import pyrender
 
         self.pyrender = pyrender
-        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self.s = supersample
+        self.size = (width, height)
+        self.renderer = pyrender.OffscreenRenderer(width * supersample, height * supersample)
 
     def render(self, geometry, K: np.ndarray, c2w: np.ndarray, extent: float) -> np.ndarray:
         pr = self.pyrender
         scene = pr.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[1.0, 1.0, 1.0])
         scene.add(pr.Mesh.from_trimesh(geometry, smooth=False))
+        s = self.s
         cam = pr.IntrinsicsCamera(
-            K[0, 0], K[1, 1], K[0, 2], K[1, 2], znear=0.01 * extent, zfar=100 * extent
+            s * K[0, 0], s * K[1, 1], s * K[0, 2], s * K[1, 2], 0.01 * extent, 100 * extent
         )
         pose = c2w.copy()
         pose[:3, 1:3] *= -1  # OpenCV -> OpenGL camera axes
         scene.add(cam, pose=pose)
         color, _ = self.renderer.render(scene, flags=pr.RenderFlags.FLAT)
-        return color.astype(np.float32) / 255.0
+        w, h = self.size
+        color = color.astype(np.float32).reshape(h, s, w, s, 3).mean((1, 3))
+        return color / 255.0
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -139,6 +147,12 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=200_000)
     p.add_argument("--max-views", type=int, default=0, help="at most this many test views")
     p.add_argument("--out", default="bench/runs/texture")
+    p.add_argument("--supersample", type=int, default=4, help="anti-aliasing of the GL renders")
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="take the meshes and texturing figures of an earlier run of this bench in --out",
+    )
     p.add_argument("--json")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--dense", help=argparse.SUPPRESS)
@@ -163,23 +177,29 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     r = open_run(args.run, "cpu")
     dense_path = out / "dense.ply"
-    t0 = time.perf_counter()
-    dense = run_mesh(r, r.cfg.mesh_resolution, r.cfg.mesh_block, True, False, progress=False)
-    save_mesh(dense, dense_path)
-    results: dict = {
-        "run": args.run,
-        "dense": {"faces": int(len(dense.faces)), "extract_colour_s": time.perf_counter() - t0},
-        "faces": args.faces,
-        "size": args.size,
-    }
+    earlier = json.loads((out / "results.json").read_text()) if args.reuse else None
+    if earlier:
+        dense = load_mesh(dense_path)
+        results = {k: v for k, v in earlier.items() if k in ("run", "dense", "faces", "size")}
+    else:
+        t0 = time.perf_counter()
+        dense = run_mesh(r, r.cfg.mesh_resolution, r.cfg.mesh_block, True, False, progress=False)
+        save_mesh(dense, dense_path)
+        results = {
+            "run": args.run,
+            "dense": {"faces": int(len(dense.faces)), "extract_colour_s": time.perf_counter() - t0},
+            "faces": args.faces,
+            "size": args.size,
+        }
     print(f"dense mesh: {len(dense.faces)} faces, {results['dense']['extract_colour_s']:.1f} s")
+    results["supersample"] = args.supersample
 
     textured = {}
     for view in args.views:
         glb = out / f"textured_{view}.glb"
         child = [sys.executable, __file__, args.run, "--child", "--dense", str(dense_path)]
         child += ["--glb", str(glb), "--faces", str(args.faces), "--size", str(args.size)]
-        res = run_child([*child, "--view", view])
+        res = earlier[f"texture_{view}"] if earlier else run_child([*child, "--view", view])
         textured[view] = glb
         results[f"texture_{view}"] = res
         print(
@@ -191,7 +211,7 @@ def main() -> None:
     n = len(scene) if args.max_views <= 0 else min(args.max_views, len(scene))
     cams = world_cameras(scene, r.to_world)
     extent = float(np.ptp(dense.vertices, axis=0).max())
-    gl = GLRenderer(scene.width, scene.height)
+    gl = GLRenderer(scene.width, scene.height, args.supersample)
     # Loaded back from the files, as a viewer would.
     geometries = {"vertex": trimesh.load(dense_path, process=False)}
     for view, glb in textured.items():
@@ -218,9 +238,14 @@ def main() -> None:
             score(name, image, gt, mask)
             row.append(image)
         t1 = time.perf_counter()
-        neural = render_camera(
-            r, scene.K[i], scene.c2w[i], scene.width, scene.height, occupancy=occ, chunks=chunks
-        ).rgb.numpy()
+        cached = out / f"neural_{i:02d}.npy"
+        if args.reuse and cached.is_file():
+            neural = np.load(cached)
+        else:
+            neural = render_camera(
+                r, scene.K[i], scene.c2w[i], scene.width, scene.height, occupancy=occ, chunks=chunks
+            ).rgb.numpy()
+            np.save(cached, neural)
         score("neural", neural, gt, mask)
         row.append(neural)
         if i < 4:

@@ -35,7 +35,9 @@ from neuralsurf.mesh.texture import (
 if TYPE_CHECKING:
     from neuralsurf.train.run import Run
 
-DEFAULT_VIEW: ViewMode = "cameras"
+# Measured on Spot (bench/texture.py, 100k faces, 2048^2): "cameras" and "normal" score the
+# same within 0.01 dB at the 20 test views, and "normal" textures 13 % faster (54 vs 63 s).
+DEFAULT_VIEW: ViewMode = "normal"
 
 
 def radiance_fn(run: Run) -> RadianceFn:
