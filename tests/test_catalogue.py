@@ -412,6 +412,18 @@ CASES: dict[str, Case] = {
     "fit: negative image height in transforms.json": Case(
         fit_on(lambda root: capture(root, h=-3)), ("transforms.json", "'h'", "got -3")
     ),
+    "fit: two frames with one image": Case(
+        fit_on(
+            lambda root: (
+                edit_json(
+                    capture(root) / "transforms.json",
+                    lambda d: d["frames"][2].update(file_path=d["frames"][1]["file_path"]),
+                )
+                or root
+            )
+        ),
+        ("transforms.json", "frame 2", "frame 1", "both use image"),
+    ),
     "fit: a fisheye transforms.json": Case(
         fit_on(lambda root: capture(root, camera_model="OPENCV_FISHEYE", k1=0.1, k2=0.01)),
         ("transforms.json", "OPENCV_FISHEYE", "undistort"),

@@ -142,6 +142,7 @@ def load(path: Path) -> Capture:
     notes: list[str] = []
     region: Normalization | None = None
     ngp_file: tuple[dict, Path] | None = None
+    used: dict[Path, str] = {}  # image -> the frame that uses it
     for split, file in files.items():
         data = _read_json(file)
         region = region or _sphere(data, file)
@@ -153,6 +154,12 @@ def load(path: Path) -> Capture:
             if not isinstance(frame, dict):
                 raise NeuralsurfError(f"{where(file)}: {label} is not an object")
             image_path = _resolve_image(root, frame.get("file_path"), f"{file}: {label}")
+            if image_path in used:
+                raise NeuralsurfError(
+                    f"{where(file)}: {label} and {used[image_path]} both use image "
+                    f"'{frame.get('file_path')}': every frame needs an image of its own"
+                )
+            used[image_path] = label
             try:
                 m = np.asarray(frame.get("transform_matrix"), dtype=np.float64)
             except (TypeError, ValueError, OverflowError):
