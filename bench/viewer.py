@@ -11,8 +11,8 @@ whose windows include the time the viewer takes between steps). The browser is h
 chromium on the same machine, so its own CPU time (reported) competes with training too;
 over an SSH tunnel it runs on the user's machine instead.
 
-``-nice``: the same with the browser at the lowest CPU priority (nice 19), which approximates
-a browser on another machine.
+``-nice``: the same with every chromium process kept at nice 19 (chromium raises its GPU
+process to -8 itself), which approximates a browser on another machine.
 
 Then ``neuralsurf view RUN``: seconds from opening the page to the render on screen (the
 centre of the view is no longer the empty background), and the server's own count from
@@ -98,17 +98,39 @@ def chromium_cpu_s() -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def nice_chromium(folder: Path) -> str:
-    """A chromium that runs at the lowest CPU priority: it gets only the time training leaves,
-    about as if it ran on another machine (the SSH-tunnel case)."""
-    path = folder / "chromium-nice"
-    path.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMIUM} "$@"\n')
-    path.chmod(0o755)
-    return str(path)
+def chromium_pids() -> list[int]:
+    pids = []
+    for pid in os.listdir("/proc"):
+        try:
+            if pid.isdigit() and b"chromium" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                pids.append(int(pid))
+        except OSError:
+            continue
+    return pids
 
 
-def open_page(pw, url: str, size=(1280, 800), executable: str = CHROMIUM):
-    browser = pw.chromium.launch(executable_path=executable, args=ARGS)
+class Renice(threading.Thread):
+    """Keeps every chromium process at nice 19, so that the browser gets only the time
+    training leaves, about as if it ran on another machine (the SSH-tunnel case). Chromium
+    sets its GPU process to nice -8 itself, and starts new processes, so this goes on."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            for pid in chromium_pids():
+                try:
+                    if os.getpriority(os.PRIO_PROCESS, pid) != 19:
+                        os.setpriority(os.PRIO_PROCESS, pid, 19)
+                except OSError:
+                    continue
+            self.stop.wait(0.5)
+
+
+def open_page(pw, url: str, size=(1280, 800)):
+    browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(url)
     page.wait_for_selector("canvas", timeout=60_000)
@@ -149,9 +171,10 @@ def fit(args, condition: str, out: Path) -> dict:
         proc = Proc([*cmd, "--viewer", "--port", "0"])
         url = proc.wait_for(r"viewer: (http://\S+)").group(1)
         with sync_playwright() as pw:
-            nice = condition.endswith("-nice")
-            exe = nice_chromium(out.parent) if nice else CHROMIUM
-            browser, page = open_page(pw, url, (1024, 700), exe)
+            renice = Renice() if condition.endswith("-nice") else None
+            if renice is not None:
+                renice.start()
+            browser, page = open_page(pw, url, (1024, 700))
             close_notice(page)
             first = proc.wait_for(r"first image sent to a browser ([\d.]+) s")
             result["first_image_s_while_training"] = float(first.group(1))
@@ -177,6 +200,8 @@ def fit(args, condition: str, out: Path) -> dict:
             result["browser_cpu_s"] = chromium_cpu_s() - cpu0
             result["wall_s"] = time.perf_counter() - t0
             browser.close()
+            if renice is not None:
+                renice.stop.set()
         assert rc == 0, "\n".join(proc.lines)
         m = re.search(
             r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) slices",
