@@ -240,13 +240,12 @@ def view(args) -> dict:
                 page.screenshot(path=str(shot))
                 img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
                 # The middle of the 3D view (left of the panel), where the object is: before
-                # the render it is white page with at most the sphere's light-blue and the
-                # frustums' orange lines; dark grey pixels are the render (of spot's patches,
-                # of the tiny torus).
+                # the render it is the white page with at most a thin light-blue line of the
+                # sphere; the render (even of white Spot, shaded) is darker over much of it.
                 h, w = img.shape[:2]
                 y, x = h // 2, int(w * 0.37)
                 patch = img[y - 40 : y + 40, x - 40 : x + 40]
-                if (patch.max(-1) < 110).mean() > 0.02:
+                if (patch.max(-1) < 235).mean() > 0.2:
                     break
                 time.sleep(0.1)
             result["page_to_first_render_s"] = time.perf_counter() - t0

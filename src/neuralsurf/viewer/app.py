@@ -86,7 +86,7 @@ class CameraState:
 def home_camera(
     centres: np.ndarray, target: np.ndarray, up: np.ndarray, fov_y: float
 ) -> CameraState:
-    """Where a browser starts: on camera 0's side, 20 degrees higher, 0.85 of its distance
+    """Where a browser starts: on camera 0's side, 20 degrees higher, 0.7 of its distance
     from the target, looking at the target with at least 60 degrees of view. Just inside the
     ring or dome of cameras nothing stands between the viewer and the object, and the
     cameras of the far side are in view around it; from further out, the near cameras'
@@ -96,7 +96,7 @@ def home_camera(
     flat = flat / max(np.linalg.norm(flat), 1e-9)
     elev = np.arcsin(np.clip(d @ up / max(np.linalg.norm(d), 1e-9), -1, 1))
     elev = min(elev + np.radians(20), np.radians(75))
-    pos = target + 0.85 * np.linalg.norm(d) * (np.cos(elev) * flat + np.sin(elev) * up)
+    pos = target + 0.7 * np.linalg.norm(d) * (np.cos(elev) * flat + np.sin(elev) * up)
     z = (target - pos) / np.linalg.norm(target - pos)
     x = np.cross(z, up)
     x /= np.linalg.norm(x)
