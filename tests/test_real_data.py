@@ -178,9 +178,13 @@ def test_fox_undistortion_matches_opencv(fox, shared_data):
 
 
 def test_fox_normalisation(fox):
+    """instant-NGP's unit cube (scale 0.33, offset 0.5) and its circumscribed sphere: the
+    cameras-only sphere (radius 0.90) held 1.5 % of the SfM points of the fox's photos."""
     capture, scene = fox
-    assert scene.normalization.rule == "cameras"
-    assert torch.all(scene.c2w[:, :3, 3].norm(dim=-1) > 1.0)
+    assert scene.normalization.rule == "format"
+    assert scene.normalization.radius == pytest.approx(0.5 / 0.33 * 3**0.5)
+    np.testing.assert_allclose(scene.normalization.center, 0.0)
+    assert torch.all(scene.c2w[:, :3, 3].norm(dim=-1) > 1.4)
     assert any("aabb_scale" in note for note in capture.notes)
 
 
@@ -192,7 +196,7 @@ def test_fox_normalisation(fox):
     [
         ("spot", "transforms", "120 total: 100 train, 20 test", "cameras"),
         ("dtu_scan24", "neus", "49 total: 42 train, 7 test", "format"),
-        ("fox", "transforms", "67 total: 58 train, 9 test", "cameras"),
+        ("fox", "transforms", "67 total: 58 train, 9 test", "format"),
     ],
 )
 def test_info_on_real_data(shared_data, capsys, name, fmt, views, norm):
