@@ -40,12 +40,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _stamp(path: Path) -> tuple[int, int] | None:
+def _stamp(path: Path) -> tuple[int, int, int] | None:
     try:
         st = path.stat()
     except OSError:
         return None
-    return st.st_mtime_ns, st.st_size
+    return st.st_ino, st.st_mtime_ns, st.st_size
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
     from neuralsurf.viewer.source import RunSource, training_cameras
 
     run_dir = Path(args.run)
+    ckpt = run_dir / CHECKPOINT
+    # Stamped before the first load: a checkpoint renamed into place while the viewer starts
+    # (stamped after it, it went unnoticed) is loaded at the first poll.
+    stamp = _stamp(ckpt)
     r = open_run(run_dir, args.device)
     source = RunSource(r)
     scene = training_cameras(r)
@@ -78,8 +82,6 @@ def run(args: argparse.Namespace) -> int:
     # job of a non-interactive shell).
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.default_int_handler)
-    ckpt = run_dir / CHECKPOINT
-    stamp = _stamp(ckpt)
     meshed = False
     try:
         while True:
