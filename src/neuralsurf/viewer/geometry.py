@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+# viser's cameras take (w, x, y, z) quaternions, COLMAP's convention too.
+from neuralsurf.data.colmap import qvec_to_rotmat as matrix_from_quat  # noqa: F401
+from neuralsurf.data.colmap import rotmat_to_qvec as quat_from_matrix  # noqa: F401
+
 
 @dataclass(frozen=True)
 class Similarity:
@@ -58,42 +62,6 @@ class Similarity:
         m[:3, 3] = self.rotation.T @ (np.asarray(position, np.float64) - self.translation)
         m[:3, 3] /= self.scale
         return torch.from_numpy(m).float()
-
-
-def quat_from_matrix(r: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) with w >= 0."""
-    r = np.asarray(r, np.float64)
-    # The largest of the four candidates keeps the square root away from zero (Shepperd).
-    diag = np.array([np.trace(r), r[0, 0], r[1, 1], r[2, 2]])
-    k = int(np.argmax(diag))
-    if k == 0:
-        w = np.sqrt(1.0 + diag[0]) / 2
-        q = [w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w)]
-        q.append((r[1, 0] - r[0, 1]) / (4 * w))
-    else:
-        i = k - 1
-        j, m = (i + 1) % 3, (i + 2) % 3
-        v = np.sqrt(1.0 + r[i, i] - r[j, j] - r[m, m]) / 2
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (r[m, j] - r[j, m]) / (4 * v)
-        q[1 + i] = v
-        q[1 + j] = (r[j, i] + r[i, j]) / (4 * v)
-        q[1 + m] = (r[m, i] + r[i, m]) / (4 * v)
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
-
-
-def matrix_from_quat(wxyz: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z), any norm -> rotation matrix (3, 3)."""
-    w, x, y, z = np.asarray(wxyz, np.float64) / np.linalg.norm(wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def up_direction(rotations: np.ndarray) -> np.ndarray:
