@@ -44,7 +44,9 @@ class TrainConfig:
     device: Literal["cpu", "cuda", "auto"] = "auto"
     """Where to train (``auto``: cuda when available)."""
     threads: int = setting(0, 0, 4096)
-    """CPU threads for PyTorch (0: one per available core)."""
+    """CPU threads for PyTorch. 0: one per available core, fewer while other processes keep
+    cores busy (given back and taken again, see ``train/threads.py``); a fixed count keeps
+    it, and 1 makes a CPU run bit-reproducible."""
     log_every: int = setting(10, 1, None)
     """Steps between scalar logs (TensorBoard and log.jsonl)."""
     val_every: int = setting(500, 0, None)

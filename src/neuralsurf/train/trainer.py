@@ -54,6 +54,7 @@ from neuralsurf.train.field_state import (
     use_background,
 )
 from neuralsurf.train.schedules import growth_of, step_values
+from neuralsurf.train.threads import ThreadShare, available_cores
 from neuralsurf.train.watch import SurfaceWatch
 
 
@@ -96,7 +97,12 @@ class Trainer:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         elif self.device.type == "cpu" and self.group.local_world > 1:
-            torch.set_num_threads(max(1, threads_default() // self.group.local_world))
+            torch.set_num_threads(max(1, available_cores() // self.group.local_world))
+        # Alone, a CPU training uses every core; beside other work it gives cores back
+        # (spin-waiting threads on shared cores cost both sides, see train/threads.py).
+        self.thread_share = None
+        if self.device.type == "cpu" and cfg.threads == 0 and self.group.local_world == 1:
+            self.thread_share = ThreadShare(available_cores())
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         self.val_scene: Scene | None = None
@@ -266,6 +272,8 @@ class Trainer:
         """One optimisation step; ``metrics["fault"]`` is 1 when it was skipped because the
         loss or a gradient was not finite (the parameters are then untouched)."""
         cfg = self.cfg
+        if self.thread_share is not None:
+            self.thread_share.tick()
         values = step_values(cfg.schedule, self.schedule_step(), self.resolutions, self.growth)
         lr = cfg.schedule.lr * values.lr_factor * self.lr_scale
         for group in self.optimizer.param_groups:
@@ -341,6 +349,7 @@ class Trainer:
             "occupancy": 1.0 if occupancy is None else occupancy.occupied.float().mean(),
             "sampled_rays": float(out.ray_index.numel()),
             "fault": float(fault),
+            "threads": float(torch.get_num_threads()),
         }
 
     def _non_finite(self, loss: torch.Tensor) -> bool:
@@ -654,7 +663,3 @@ def _trained_steps(path: Path) -> int:
         return int(load_checkpoint(path).get("step", 1))
     except NeuralsurfError:
         return 1  # unreadable: never replace what we cannot read
-
-
-def threads_default() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
