@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from neuralsurf.commands.eval import scene_filter
 from neuralsurf.data import neus
-from neuralsurf.data.scene import Capture
+from neuralsurf.data.capture import Capture
 from neuralsurf.eval.geometry import sample_surface, surface_distances
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_mesh

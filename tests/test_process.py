@@ -18,8 +18,8 @@ from tiny import TINY_SET
 
 from neuralsurf.cli import main
 from neuralsurf.data import neus
+from neuralsurf.data.capture import Normalization
 from neuralsurf.data.load import load_scene
-from neuralsurf.data.normalize import Normalization
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.process import ProcessOptions, process
 from neuralsurf.process.align import (

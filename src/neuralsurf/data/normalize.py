@@ -14,46 +14,10 @@ Rules, in order of precedence:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.errors import NeuralsurfError
-
-if TYPE_CHECKING:
-    from neuralsurf.data.scene import Capture
-
-
-@dataclass
-class Normalization:
-    """A similarity ``world = to_world @ normalised`` and how it was chosen."""
-
-    rule: str
-    to_world: np.ndarray  # (4, 4)
-    detail: str = ""
-
-    @property
-    def center(self) -> np.ndarray:
-        return self.to_world[:3, 3]
-
-    @property
-    def radius(self) -> float:
-        return float(np.cbrt(np.linalg.det(self.to_world[:3, :3])))
-
-    @staticmethod
-    def sphere(center, radius: float, rule: str, detail: str = "") -> Normalization:
-        if not np.isfinite(radius) or radius <= 0:
-            raise NeuralsurfError(f"the bounding sphere radius must be positive, got {radius}")
-        center = np.asarray(center, dtype=np.float64)
-        if center.shape != (3,) or not np.all(np.isfinite(center)):
-            raise NeuralsurfError(
-                f"the bounding sphere centre must be 3 finite numbers, got {center}"
-            )
-        m = np.eye(4)
-        m[:3, :3] *= radius
-        m[:3, 3] = np.asarray(center, dtype=np.float64)
-        return Normalization(rule, m, detail)
 
 
 def closest_point_to_axes(c2w: np.ndarray) -> np.ndarray:

@@ -19,37 +19,11 @@ import torch
 
 from neuralsurf.data import images as imio
 from neuralsurf.data.cameras import camera_rays, check_poses
-from neuralsurf.data.normalize import Normalization, normalize
+from neuralsurf.data.capture import Capture, Normalization
+from neuralsurf.data.normalize import normalize
 from neuralsurf.errors import NeuralsurfError, where
 
 Split = Literal["train", "test", "all"]
-
-
-@dataclass
-class Capture:
-    """What a loader read, before normalisation. All arrays are for every frame of the input."""
-
-    format: str
-    root: Path
-    source: str  # file the cameras came from, for error messages
-    names: list[str]
-    image_paths: list[Path]
-    K: np.ndarray  # (N, 3, 3) pixel intrinsics at full resolution
-    c2w: np.ndarray  # (N, 4, 4) camera-to-world, OpenCV axes, input world coordinates
-    width: int
-    height: int
-    mask_paths: list[Path] | None = None
-    distortion: np.ndarray | None = None  # (N, 6) k1 k2 k3 k4 p1 p2, or None
-    splits: dict[str, list[int]] | None = None  # the format's own splits, if it has them
-    region: Normalization | None = None  # region of interest given by the format
-    points: np.ndarray | None = None  # (M, 3) SfM points, if any
-    alpha_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    frame_labels: list[str] | None = None  # "frame 12 of transforms.json" per frame
-    # For in-memory captures (synthetic scenes): frame index -> (rgb (H,W,3), mask (H,W)|None).
-    pixels: Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None = None
-    background: tuple[float, float, float] | None = None  # known background for in-memory
-    pixel_masks: bool = False  # whether ``pixels`` returns masks
-    notes: list[str] = field(default_factory=list)
 
 
 @dataclass

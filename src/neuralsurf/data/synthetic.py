@@ -29,8 +29,7 @@ import numpy as np
 import torch
 
 from neuralsurf.data.cameras import camera_rays
-from neuralsurf.data.normalize import Normalization
-from neuralsurf.data.scene import Capture
+from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.errors import NeuralsurfError
 
 PointFunction = Callable[[torch.Tensor], torch.Tensor]

@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from neuralsurf.data.cameras import opengl_to_opencv
+from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.data.images import read_image
-from neuralsurf.data.normalize import Normalization
-from neuralsurf.data.scene import Capture
 from neuralsurf.errors import NeuralsurfError, where
 
 SPLIT_FILES = {

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from neuralsurf.data import colmap
-from neuralsurf.data.scene import Capture
+from neuralsurf.data.capture import Capture
 
 
 @dataclass

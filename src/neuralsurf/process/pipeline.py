@@ -35,8 +35,8 @@ from tqdm import tqdm
 from neuralsurf.atomic import alive, atomic_write_text
 from neuralsurf.data import colmap
 from neuralsurf.data.cameras import opengl_to_opencv
+from neuralsurf.data.capture import Normalization
 from neuralsurf.data.images import read_mask
-from neuralsurf.data.normalize import Normalization
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.lock import folder_lock
 from neuralsurf.process import frames as frames_io

@@ -19,7 +19,7 @@ from PIL import Image, ImageDraw
 
 from neuralsurf.atomic import atomic_write
 from neuralsurf.data.cameras import project
-from neuralsurf.data.normalize import Normalization
+from neuralsurf.data.capture import Normalization
 
 TILE_WIDTH = 480
 OUTLINE = (255, 220, 0)

@@ -32,7 +32,8 @@ from typing import Literal
 
 import numpy as np
 
-from neuralsurf.data.normalize import Normalization, closest_point_to_axes
+from neuralsurf.data.capture import Normalization
+from neuralsurf.data.normalize import closest_point_to_axes
 from neuralsurf.errors import NeuralsurfError
 
 SceneType = Literal["object", "indoor", "outdoor"]
