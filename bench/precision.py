@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from neuralsurf.eval.geometry import sample_surface
+from neuralsurf.eval.metrics import sample_surface
 from neuralsurf.field.gradients import sdf_derivatives
 from neuralsurf.mesh.io import load_mesh
 from neuralsurf.native import use_cpu_settings

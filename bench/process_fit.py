@@ -34,10 +34,10 @@ import numpy as np
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from neuralsurf.commands.eval import scene_filter
 from neuralsurf.data import neus
 from neuralsurf.data.capture import Capture
-from neuralsurf.eval.geometry import sample_surface, surface_distances
+from neuralsurf.eval.cull import scene_filter
+from neuralsurf.eval.metrics import sample_surface, surface_distances
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_mesh
 from neuralsurf.process.align import (

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from neuralsurf.commands.mesh import run_mesh
-from neuralsurf.eval.geometry import evaluate_geometry
+from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.train.checkpoint import CHECKPOINT

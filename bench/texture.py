@@ -169,7 +169,7 @@ def main() -> None:
     from neuralsurf.chunks import Chunks
     from neuralsurf.commands.mesh import run_mesh
     from neuralsurf.commands.render import render_camera
-    from neuralsurf.eval.geometry import evaluate_geometry
+    from neuralsurf.eval.metrics import evaluate_geometry
     from neuralsurf.mesh import load_geometry, load_mesh, save_mesh
     from neuralsurf.train.run import open_run
 

@@ -17,14 +17,10 @@ from skimage.metrics import structural_similarity
 from neuralsurf import cli
 from neuralsurf.commands import eval as eval_cmd
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.eval.geometry import (
-    closest_point_on_triangle,
-    cull_points,
-    evaluate_geometry,
-    point_to_mesh_distance,
-    sample_surface,
-)
+from neuralsurf.eval.cull import cull_points
+from neuralsurf.eval.distance import point_to_mesh_distance
 from neuralsurf.eval.image import PSNR_CAP, lpips_or_none, psnr, ssim
+from neuralsurf.eval.metrics import evaluate_geometry, sample_surface
 from neuralsurf.mesh import Mesh, PointCloud, save_mesh
 
 
@@ -59,18 +55,20 @@ def random_mesh(rng: np.random.Generator, nv: int = 40, nf: int = 120) -> Mesh:
     return Mesh(v, f)
 
 
-def test_closest_point_hand_cases():
-    tri = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+def test_distance_hand_cases():
+    mesh = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), [[0, 1, 2]])
     cases = {
-        (0.2, 0.2, 0.7): (0.2, 0.2, 0.0),  # face
-        (-1.0, -1.0, 0.0): (0.0, 0.0, 0.0),  # vertex A
-        (2.0, -0.5, 1.0): (1.0, 0.0, 0.0),  # vertex B
-        (0.5, -2.0, 0.0): (0.5, 0.0, 0.0),  # edge AB
-        (1.0, 1.0, 0.0): (0.5, 0.5, 0.0),  # edge BC
+        (0.2, 0.2, 0.7): 0.7,  # face
+        (-1.0, -1.0, 0.0): math.sqrt(2),  # vertex A
+        (2.0, -0.5, 1.0): math.sqrt(2.25),  # vertex B
+        (0.5, -2.0, 0.0): 2.0,  # edge AB
+        (1.0, 1.0, 0.0): math.sqrt(0.5),  # edge BC
     }
-    p = np.array(list(cases))
-    q = closest_point_on_triangle(p, *(np.repeat(tri[i : i + 1], len(p), 0) for i in range(3)))
-    np.testing.assert_allclose(q, np.array(list(cases.values())), atol=1e-15)
+    d = point_to_mesh_distance(np.array(list(cases)), mesh)
+    np.testing.assert_allclose(d, list(cases.values()), atol=1e-15)
+    assert point_to_mesh_distance(np.zeros((0, 3)), mesh).shape == (0,)
+    with pytest.raises(NeuralsurfError, match="no faces"):
+        point_to_mesh_distance(np.zeros((1, 3)), Mesh(mesh.vertices, np.zeros((0, 3))))
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -86,17 +84,13 @@ def test_point_to_mesh_distance_equals_brute_force(seed):
     np.testing.assert_allclose(point_to_mesh_distance(points, mesh), expected, atol=1e-10)
 
 
-def test_point_to_mesh_distance_dense_mesh_and_upper_bound():
+def test_point_to_mesh_distance_dense_mesh():
     ico = trimesh.creation.icosphere(subdivisions=4)
     mesh = Mesh(ico.vertices, ico.faces)
     rng = np.random.default_rng(0)
     points = rng.uniform(-1.5, 1.5, (300, 3))
     expected = reference_distance(points, mesh.vertices[mesh.faces]).min(1)
     np.testing.assert_allclose(point_to_mesh_distance(points, mesh), expected, atol=1e-12)
-    bounded = point_to_mesh_distance(points, mesh, upper_bound=0.2)
-    near = expected <= 0.2
-    np.testing.assert_allclose(bounded[near], expected[near], atol=1e-12)
-    assert np.all(bounded[~near] > 0.2)
 
 
 def test_sample_surface_is_area_uniform():
@@ -309,15 +303,10 @@ def test_eval_command_culls_to_the_views(tmp_path, monkeypatch):
 
 
 def test_precision_and_recall_do_not_depend_on_max_dist():
-    """max_dist bounds the distance search, which then knows only that farther samples are
-    farther (their distances come back inflated): with tau above max_dist, precision and
-    recall were computed from those (a surface 0.5 away, tau 0.5: precision 0.988 with a
-    bound of 0.1). They must equal the unbounded ones; only the means leave far samples out."""
-    import trimesh
-
-    from neuralsurf.eval.geometry import evaluate_geometry
-    from neuralsurf.mesh.extract import Mesh
-
+    """With tau above max_dist, precision and recall once came from a distance search
+    bounded by max_dist, which knew only that farther samples were farther (a surface 0.5
+    away, tau 0.5: precision 0.988 with a bound of 0.1). They must equal the unbounded ones;
+    only the means leave far samples out."""
     fine = trimesh.creation.icosphere(subdivisions=6, radius=1.0)
     coarse = trimesh.creation.icosphere(subdivisions=3, radius=1.5)  # 0.48-0.5 from `fine`
     near = trimesh.creation.icosphere(subdivisions=3, radius=1.0)  # within max_dist

@@ -11,7 +11,8 @@ import trimesh
 
 from neuralsurf import atomic as atomic_io
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.eval.geometry import point_to_mesh_distance, sample_surface
+from neuralsurf.eval.distance import point_to_mesh_distance
+from neuralsurf.eval.metrics import sample_surface
 from neuralsurf.mesh import (
     Mesh,
     PointCloud,

@@ -13,7 +13,7 @@ from pathlib import Path
 from neuralsurf.atomic import check_writable
 from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.data.synthetic import shape as synthetic_shape
-from neuralsurf.eval.geometry import evaluate_geometry
+from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import Mesh, save_mesh
 from neuralsurf.report import write_report

@@ -5,22 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from neuralsurf.atomic import atomic_write, check_writable
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
-from neuralsurf.eval.geometry import (
-    GeometryMetrics,
-    cull_points,
-    evaluate_geometry,
-    surface_area,
-)
+from neuralsurf.eval.cull import scene_filter
 from neuralsurf.eval.image import lpips_or_none, psnr, ssim
+from neuralsurf.eval.metrics import GeometryMetrics, evaluate_geometry, surface_area
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_geometry, load_mesh
 
@@ -75,31 +69,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", metavar="OUT", help="also write the metrics to this JSON file")
     p.set_defaults(func=run)
-
-
-def scene_filter(data: str) -> Callable[[np.ndarray], np.ndarray]:
-    """keep(points (P, 3) world) -> (P,) bool: points the capture's cameras saw (see
-    :func:`cull_points`), for :func:`evaluate_geometry`."""
-    from neuralsurf import load_scene
-
-    scene = load_scene(data, split="all")
-    to_norm = torch.linalg.inv(scene.to_world.double())
-    masks = scene.masks
-
-    def keep(points: np.ndarray) -> np.ndarray:
-        p = torch.as_tensor(points, dtype=torch.float64)
-        p = p @ to_norm[:3, :3].T + to_norm[:3, 3]
-        return cull_points(
-            p.numpy(),
-            scene.K,
-            scene.c2w,
-            scene.width,
-            scene.height,
-            masks=masks,
-            distortion=scene.distortion,
-        )
-
-    return keep
 
 
 def format_table(m: GeometryMetrics) -> str:

@@ -1,13 +1,9 @@
 """Evaluation: surface metrics against a ground truth, and image metrics."""
 
-from neuralsurf.eval.geometry import (
-    GeometryMetrics,
-    cull_points,
-    evaluate_geometry,
-    point_to_mesh_distance,
-    sample_surface,
-)
+from neuralsurf.eval.cull import cull_points, scene_filter
+from neuralsurf.eval.distance import point_to_mesh_distance
 from neuralsurf.eval.image import lpips_or_none, psnr, ssim
+from neuralsurf.eval.metrics import GeometryMetrics, evaluate_geometry, sample_surface
 
 __all__ = [
     "GeometryMetrics",
@@ -17,5 +13,6 @@ __all__ = [
     "point_to_mesh_distance",
     "psnr",
     "sample_surface",
+    "scene_filter",
     "ssim",
 ]
