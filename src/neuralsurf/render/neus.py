@@ -76,7 +76,7 @@ def weights_from_alpha(alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return alpha * trans[:, :-1], trans
 
 
-def upsample_alpha(z: torch.Tensor, sdf: torch.Tensor, inv_s: float) -> torch.Tensor:
+def upsample_alpha(z: torch.Tensor, sdf: torch.Tensor, inv_s: torch.Tensor | float) -> torch.Tensor:
     """Alpha between consecutive samples for importance sampling (official NeuS ``up_sample``).
 
     z, sdf: (R, S) at the sample positions. The slope is clamped to be non-positive and the

@@ -69,7 +69,9 @@ def neuralangelo_fast() -> TrainConfig:
             color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
             background=BackgroundConfig(samples=16, hidden=64, layers=3, freqs=6),
         ),
-        sampling=SamplingConfig(coarse=32, importance_rounds=2, importance=16, occupancy_res=64),
+        sampling=SamplingConfig(
+            coarse=32, importance_rounds=2, importance=16, occupancy_res=64, prune_weight=1e-3
+        ),
         schedule=ScheduleConfig(
             iterations=3_000,
             lr=1e-2,

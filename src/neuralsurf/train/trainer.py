@@ -310,15 +310,16 @@ class Trainer:
         # Per-sample means are over the samples of all processes: DDP averages the
         # processes' gradients, so each divides its sum by (all samples / processes).
         per_process = None  # one process: each loss counts its own samples
+        counted = out.valid if out.sample_weight is None else out.sample_weight
         if self.group.active:
-            n_valid = self.group.sum([float(out.valid.sum())], self.device)[0]
+            n_valid = self.group.sum([float(counted.sum())], self.device)[0]
             per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
         l_rgb = losses.rgb_l1(out.rgb, target)
-        l_eik = losses.eikonal(out.gradient, out.valid, per_process)
+        l_eik = losses.eikonal(out.gradient, counted, per_process)
         loss = l_rgb + cfg.schedule.eikonal_weight * l_eik
         l_curv = torch.zeros(())
         if out.laplacian is not None:
-            l_curv = losses.curvature(out.laplacian, out.valid, per_process)
+            l_curv = losses.curvature(out.laplacian, counted, per_process)
             loss = loss + values.curvature_weight * l_curv
         l_mask = torch.zeros(())
         if cfg.schedule.mask_weight > 0 and self.masks is not None:
