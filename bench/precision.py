@@ -35,7 +35,7 @@ from neuralsurf.eval.metrics import sample_surface
 from neuralsurf.field.gradients import sdf_derivatives
 from neuralsurf.mesh.io import load_mesh
 from neuralsurf.native import use_cpu_settings
-from neuralsurf.train.run import open_run
+from neuralsurf.run import open_run
 
 
 def round_tf32(x: torch.Tensor) -> torch.Tensor:

@@ -25,19 +25,18 @@ from pathlib import Path
 
 import torch
 
-from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
 from neuralsurf.native import use_cpu_settings
+from neuralsurf.run import open_run
 from neuralsurf.train.checkpoint import CHECKPOINT
-from neuralsurf.train.run import open_run
 
 
 def measure(run_dir: Path, checkpoint: Path, gt, resolution: int, tau: float) -> dict:
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     r = open_run(run_dir, "cpu", checkpoint)
     t0 = time.perf_counter()
-    mesh = run_mesh(r, resolution, 128, colors=False, keep_largest=False, progress=False)
+    mesh = r.mesh(resolution, 128, colors=False, keep_largest=False, progress=False)
     mesh_s = time.perf_counter() - t0
     whole = evaluate_geometry(mesh, gt, tau=tau)
     largest = evaluate_geometry(keep_largest_component(mesh), gt, tau=tau)

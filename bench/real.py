@@ -27,11 +27,10 @@ import numpy as np
 import torch
 
 from neuralsurf.chunks import Chunks
-from neuralsurf.commands.render import render_camera
 from neuralsurf.eval.image import psnr, ssim
 from neuralsurf.native import use_cpu_settings
+from neuralsurf.run import open_run
 from neuralsurf.train.checkpoint import CHECKPOINT
-from neuralsurf.train.run import open_run
 
 
 def spread(n: int, k: int) -> list[int]:
@@ -47,9 +46,7 @@ def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dic
     for i in spread(len(scene), views):
         dist = None if scene.distortion is None else scene.distortion[i]
         with torch.no_grad():
-            img = render_camera(
-                r, scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks
-            )
+            img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
         scores.append((psnr(pred, gt), ssim(pred, gt)))
     return {

@@ -49,7 +49,7 @@ def texture_child(args: argparse.Namespace) -> None:
     import torch
 
     from neuralsurf.mesh import load_mesh, save_mesh, texture
-    from neuralsurf.train.run import open_run
+    from neuralsurf.run import open_run
 
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))
     r = open_run(args.run, "cpu")
@@ -167,11 +167,9 @@ def main() -> None:
     from PIL import Image
 
     from neuralsurf.chunks import Chunks
-    from neuralsurf.commands.mesh import run_mesh
-    from neuralsurf.commands.render import render_camera
     from neuralsurf.eval.metrics import evaluate_geometry
     from neuralsurf.mesh import load_geometry, load_mesh, save_mesh
-    from neuralsurf.train.run import open_run
+    from neuralsurf.run import open_run
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -183,7 +181,7 @@ def main() -> None:
         results = {k: v for k, v in earlier.items() if k in ("run", "dense", "faces", "size")}
     else:
         t0 = time.perf_counter()
-        dense = run_mesh(r, r.cfg.mesh_resolution, r.cfg.mesh_block, True, False, progress=False)
+        dense = r.mesh(r.cfg.mesh_resolution, r.cfg.mesh_block, True, False, progress=False)
         save_mesh(dense, dense_path)
         results = {
             "run": args.run,
@@ -242,8 +240,8 @@ def main() -> None:
         if args.reuse and cached.is_file():
             neural = np.load(cached)
         else:
-            neural = render_camera(
-                r, scene.K[i], scene.c2w[i], scene.width, scene.height, occupancy=occ, chunks=chunks
+            neural = r.render(
+                scene.K[i], scene.c2w[i], scene.width, scene.height, occupancy=occ, chunks=chunks
             ).rgb.numpy()
             np.save(cached, neural)
         score("neural", neural, gt, mask)

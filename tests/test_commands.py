@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -36,3 +38,25 @@ def test_eval_images_scores_each_view_once(run, monkeypatch):
     monkeypatch.setattr(eval_command, "psnr", lambda a, b: calls.append(1) or real(a, b))
     assert main(["eval", str(run), "--images", "--max-views", "2"]) == 0
     assert len(calls) == 2  # it was 4: once per view, then again for the mean
+
+
+def test_render_never_reaches_the_trainer(run, tmp_path):
+    """``render`` opens a run through :mod:`neuralsurf.run`: of ``train/`` it needs only what
+    describes the model (config, schedules, field state, checkpoint layout), not the trainer."""
+    out = tmp_path / "views"
+    argv = ["render", str(run), "--max-views", "1", "--what", "rgb", "-o", str(out)]
+    code = f"""
+import argparse, sys
+import neuralsurf.commands.render as render
+p = argparse.ArgumentParser()
+render.add_parser(p.add_subparsers())
+args = p.parse_args({argv!r})
+assert args.func(args) == 0
+print(" ".join(sorted(m for m in sys.modules if m.startswith("neuralsurf.train"))))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert len(list(out.glob("*_rgb.png"))) == 1
+    loaded = set(proc.stdout.split("\n")[-2].split())
+    model = {"config", "schedules", "field_state", "checkpoint"}
+    assert loaded == {"neuralsurf.train"} | {f"neuralsurf.train.{m}" for m in model}

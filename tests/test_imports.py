@@ -107,6 +107,22 @@ def test_no_import_cycles():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
+def test_commands_are_not_imported_below_them():
+    """``commands/`` parse arguments and print: nothing else imports them, nor one another
+    (shared argparse helpers live in ``commands/options.py``)."""
+    graph = import_graph()
+    shared = {"neuralsurf.commands", "neuralsurf.commands.options"}
+    bad = [
+        f"{a} imports {b}"
+        for a, deps in graph.items()
+        for b in deps
+        if b.startswith("neuralsurf.commands.")
+        and b not in shared
+        and a not in ("neuralsurf.cli", "neuralsurf.__main__")
+    ]
+    assert not bad, bad
+
+
 def imports_after(code: str) -> set[str]:
     """The neuralsurf and torch modules loaded by ``code`` in a fresh interpreter."""
     out = subprocess.run(

@@ -373,7 +373,7 @@ def test_orbit_cameras_are_upright_and_look_at_the_origin():
     """Orbit views keep the training cameras' up direction (an upside-down orbit was seen on
     spot) and look at the origin from the training cameras' distance."""
     from neuralsurf import load_scene
-    from neuralsurf.commands.render import orbit_cameras
+    from neuralsurf.render.orbit import orbit_cameras
 
     scene = load_scene("synthetic:sphere?views=8&size=16", split="all")
     train_up = -scene.c2w[:, :3, 1].mean(0)

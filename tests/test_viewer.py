@@ -27,8 +27,8 @@ from tiny import TINY_SET
 
 from neuralsurf.cli import main
 from neuralsurf.render.image import render_view
+from neuralsurf.run import open_run
 from neuralsurf.train.checkpoint import load_checkpoint
-from neuralsurf.train.run import open_run
 from neuralsurf.viewer.gate import GateClosed, StepGate
 from neuralsurf.viewer.geometry import (
     Similarity,

@@ -1,4 +1,12 @@
-"""Opening a finished (or interrupted) run folder for the mesh, render and eval commands."""
+"""A trained run: open its folder (a finished or interrupted ``fit``), and mesh or render it.
+
+    >>> r = open_run("runs/x")
+    >>> mesh = r.mesh(resolution=512)  # world coordinates
+    >>> img = r.render(K, c2w, 640, 480)  # K (3, 3), c2w (4, 4) in the normalised frame
+
+The checkpoint layout is :mod:`neuralsurf.train.checkpoint`'s; the model is rebuilt from the
+run's :class:`TrainConfig`. Nothing here trains: the trainer is not imported.
+"""
 
 from __future__ import annotations
 
@@ -8,16 +16,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuralsurf.chunks import Chunks
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.device import pick_device
+from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
+from neuralsurf.mesh.extract import (
+    Mesh,
+    crop_to_sphere,
+    extract_mesh,
+    keep_largest_component,
+    transform,
+)
+from neuralsurf.render.image import ImageRender, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
 from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
 from neuralsurf.train.config import TrainConfig, check, from_dict
 from neuralsurf.train.field_state import build_model, field_state, resolutions_of
 from neuralsurf.train.schedules import growth_of, step_values
+
+
+class NoSurfaceError(NeuralsurfError):
+    """The SDF has no zero level set in the region meshed."""
 
 
 @dataclass
@@ -66,6 +88,76 @@ class Run:
             return self.model.color(x, normal, -normal, feat, None)
 
         return color
+
+    def mesh(
+        self,
+        resolution: int,
+        block: int = 128,
+        colors: bool = False,
+        keep_largest: bool = False,
+        progress: bool = True,
+        group: Group | None = None,
+        crop: bool = True,
+    ) -> Mesh | None:
+        """The surface in the input's world coordinates, by marching cubes on a
+        ``resolution``^3 grid over the bounding sphere's cube, ``block``^3 cells at a time
+        (None on the processes of a ``group`` other than rank 0, which share the blocks).
+        ``colors``: vertex colours from the colour network; ``crop``: only the part inside
+        the bounding sphere, the region the run models (:func:`crop_to_sphere`)."""
+        if resolution < 8 or resolution > 8192:
+            raise NeuralsurfError(f"--resolution must be between 8 and 8192, got {resolution}")
+        if block < 4 or block > 1024:
+            raise NeuralsurfError(f"--block must be between 4 and 1024, got {block}")
+        mesh = extract_mesh(
+            self.sdf_fn(),
+            ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
+            resolution,
+            block=block,
+            color_fn=self.color_fn() if colors else None,
+            progress=progress,
+            device=self.device,
+            group=group,
+        )
+        if mesh is None:
+            return None
+        if crop:
+            mesh = crop_to_sphere(mesh)
+        if len(mesh.faces) == 0:
+            raise NoSurfaceError(
+                f"the SDF of run '{self.path}' has no zero level set inside the bounding sphere "
+                "(training failed or has barely started)"
+            )
+        if keep_largest:
+            mesh = keep_largest_component(mesh)
+        return transform(mesh, self.to_world)
+
+    def render(
+        self,
+        K: torch.Tensor,
+        c2w: torch.Tensor,
+        width: int,
+        height: int,
+        distortion: torch.Tensor | None = None,
+        occupancy: OccupancyGrid | None = None,
+        chunks: Chunks | None = None,
+    ) -> ImageRender:
+        """A view of the run: K (3, 3) pixel intrinsics, c2w (4, 4) OpenCV camera-to-world in
+        the normalised frame, distortion (6,) as in :func:`neuralsurf.data.cameras.project`.
+        ``occupancy`` (:meth:`occupancy`) skips empty space; ``chunks`` keeps a chunk size
+        halved on out-of-memory for the next views."""
+        return render_view(
+            self.model,
+            K,
+            c2w,
+            width,
+            height,
+            self.field_state(),
+            self.cfg.sampling,
+            self.background_color,
+            distortion,
+            chunk=chunks or self.cfg.render_chunk,
+            occupancy=occupancy,
+        )
 
 
 def _first_problem(exc: RuntimeError) -> str:

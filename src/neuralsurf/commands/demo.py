@@ -11,16 +11,15 @@ import json
 from pathlib import Path
 
 from neuralsurf.atomic import check_writable
-from neuralsurf.commands.mesh import run_mesh
 from neuralsurf.data.synthetic import shape as synthetic_shape
 from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import Mesh, save_mesh
 from neuralsurf.report import write_report
+from neuralsurf.run import open_run
 from neuralsurf.train.checkpoint import atomic_write_text
 from neuralsurf.train.config import apply_overrides, check_length
 from neuralsurf.train.presets import preset
-from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
 
 
@@ -69,8 +68,7 @@ def _demo(args: argparse.Namespace, cfg, run_dir: Path) -> int:
         print(f"interrupted; continue with: neuralsurf fit --resume --output {run_dir}")
         return 130
     r = open_run(run_dir, cfg.device)
-    mesh = run_mesh(
-        r,
+    mesh = r.mesh(
         cfg.mesh_resolution,
         cfg.mesh_block,
         colors=True,

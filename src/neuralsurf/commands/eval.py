@@ -96,9 +96,8 @@ def format_table(m: GeometryMetrics) -> str:
 
 def run_images(args: argparse.Namespace) -> int:
     """``eval RUN --images``: render held-out views and compare them with the photos."""
-    from neuralsurf.commands.render import render_camera
     from neuralsurf.report import write_report
-    from neuralsurf.train.run import open_run
+    from neuralsurf.run import open_run
 
     r = open_run(args.mesh)
     check_writable(r.path)
@@ -111,8 +110,7 @@ def run_images(args: argparse.Namespace) -> int:
     rows = []
     for i in range(n):
         dist = None if scene.distortion is None else scene.distortion[i]
-        img = render_camera(
-            r,
+        img = r.render(
             scene.K[i],
             scene.c2w[i],
             scene.width,

@@ -6,24 +6,20 @@ import argparse
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from neuralsurf import distributed
 from neuralsurf.atomic import check_writable
-from neuralsurf.commands.info import add_scene_options
-from neuralsurf.commands.mesh import (
-    NoSurfaceError,
-    check_mesh_options,
-    run_mesh,
-    write_textured,
-)
+from neuralsurf.commands.options import add_scene_options, check_mesh_options
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.lock import folder_lock
-from neuralsurf.mesh import save_mesh
+from neuralsurf.mesh import Mesh, save_mesh, texture
+from neuralsurf.mesh.bake import PREVIEW, preview
 from neuralsurf.report import write_report
+from neuralsurf.run import NoSurfaceError, Run, open_run
 from neuralsurf.train.config import apply_overrides, check_length, describe_settings
 from neuralsurf.train.presets import PRESETS, preset
-from neuralsurf.train.run import open_run
 from neuralsurf.train.trainer import DataSpec, Trainer
 from neuralsurf.viewer.options import (
     add_viewer_options,
@@ -188,6 +184,22 @@ def _fit(args: argparse.Namespace) -> int:
         return _train(args, run_dir)
 
 
+def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: bool) -> Path:
+    """RUN/mesh.glb: ``mesh`` (world coordinates) decimated to ``target_faces`` (when it has
+    more) and textured, and its preview RUN/mesh_texture.png beside a held-out photo."""
+    t0 = time.perf_counter()
+    target = target_faces if target_faces < len(mesh.faces) else None
+    textured = texture(r, mesh, target, size, progress=progress)
+    out = r.path / "mesh.glb"
+    save_mesh(textured, out)
+    preview(r, textured, r.path / PREVIEW)
+    print(
+        f"wrote {out}: {len(textured.faces)} faces, {size}^2 texture, "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return out
+
+
 def _train(args: argparse.Namespace, run_dir: Path) -> int:
     if args.resume:
         trainer = Trainer(preset(args.preset), DataSpec(""), run_dir, resume=True)
@@ -256,8 +268,7 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         trainer.group.barrier()  # rank 0 has written the final checkpoint
         r = open_run(run_dir, str(trainer.device))
         try:
-            mesh = run_mesh(
-                r,
+            mesh = r.mesh(
                 trainer.cfg.mesh_resolution,
                 trainer.cfg.mesh_block,
                 colors=True,

@@ -7,6 +7,7 @@ import argparse
 import numpy as np
 import torch
 
+from neuralsurf.commands.options import add_scene_options
 from neuralsurf.data.cameras import project
 from neuralsurf.data.load import load_capture
 from neuralsurf.data.scene import Scene, build_scene
@@ -17,28 +18,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("path", help="capture folder, transforms .json, or synthetic:NAME")
     add_scene_options(p)
     p.set_defaults(func=run)
-
-
-def add_scene_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every command that loads a capture."""
-    p.add_argument(
-        "--format", default="auto", choices=["auto", "transforms", "neus", "colmap", "synthetic"]
-    )
-    p.add_argument("--downscale", type=int, default=1, help="integer image downscale factor")
-    p.add_argument(
-        "--holdout-every",
-        type=int,
-        default=8,
-        help="formats without splits hold out every N-th view for 'test' (default 8)",
-    )
-    p.add_argument(
-        "--center",
-        type=float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        help="bounding-sphere centre in world units (default: estimated)",
-    )
-    p.add_argument("--radius", type=float, help="bounding-sphere radius in world units")
 
 
 def describe(scene: Scene) -> list[str]:

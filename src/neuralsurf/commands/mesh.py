@@ -9,39 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from neuralsurf.atomic import check_writable
-from neuralsurf.distributed import Group
-from neuralsurf.errors import NeuralsurfError
-from neuralsurf.mesh import (
-    Mesh,
-    colorize,
-    crop_to_sphere,
-    decimate,
-    extract_mesh,
-    keep_largest_component,
-    save_mesh,
-    texture,
-    transform,
-)
+from neuralsurf.commands.options import check_mesh_options
+from neuralsurf.mesh import colorize, decimate, save_mesh, texture
 from neuralsurf.mesh.bake import PREVIEW, preview
 from neuralsurf.mesh.decimate import check_target_faces
-from neuralsurf.mesh.texture import check_texture_size
-from neuralsurf.train.run import Run, open_run
-
-MESH_SUFFIXES = (".ply", ".obj", ".glb")
-
-
-class NoSurfaceError(NeuralsurfError):
-    """The SDF has no zero level set in the region meshed."""
-
-
-def memory_bound_mb(block: int) -> float:
-    """Upper bound of the extractor's working memory besides the output mesh (MiB).
-
-    One block's samples (3 float32 coordinates + 1 float64 value per sample, (block+1)^3
-    samples), plus the network's activations for a chunk of at most 2^18 points (bounded by
-    the chunk, not the resolution).
-    """
-    return (block + 1) ** 3 * (12 + 8 + 8) / 2**20
+from neuralsurf.run import open_run
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -112,78 +84,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def run_mesh(
-    run: Run,
-    resolution: int,
-    block: int,
-    colors: bool,
-    keep_largest: bool,
-    progress: bool = True,
-    group: Group | None = None,
-    crop: bool = True,
-) -> Mesh | None:
-    """Extract a run's surface in the input's world coordinates (None on the processes of a
-    ``group`` other than rank 0, which share the blocks). ``crop``: only the part inside the
-    bounding sphere, the region the run models (:func:`crop_to_sphere`)."""
-    if resolution < 8 or resolution > 8192:
-        raise NeuralsurfError(f"--resolution must be between 8 and 8192, got {resolution}")
-    if block < 4 or block > 1024:
-        raise NeuralsurfError(f"--block must be between 4 and 1024, got {block}")
-    mesh = extract_mesh(
-        run.sdf_fn(),
-        ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
-        resolution,
-        block=block,
-        color_fn=run.color_fn() if colors else None,
-        progress=progress,
-        device=run.device,
-        group=group,
-    )
-    if mesh is None:
-        return None
-    if crop:
-        mesh = crop_to_sphere(mesh)
-    if len(mesh.faces) == 0:
-        raise NoSurfaceError(
-            f"the SDF of run '{run.path}' has no zero level set inside the bounding sphere "
-            "(training failed or has barely started)"
-        )
-    if keep_largest:
-        mesh = keep_largest_component(mesh)
-    return transform(mesh, run.to_world)
-
-
-def check_mesh_options(out: Path, texture: bool, texture_size: int, target_faces) -> None:
-    """The one-line errors of bad output/decimation/texture options, before any work."""
-    if out.suffix.lower() not in MESH_SUFFIXES:
-        raise NeuralsurfError(f"output '{out}' must end in {', '.join(MESH_SUFFIXES)}")
-    if target_faces is not None and target_faces < 1:
-        raise NeuralsurfError(f"--target-faces must be at least 1, got {target_faces}")
-    if texture:
-        check_texture_size(texture_size)
-        if out.suffix.lower() == ".ply":
-            raise NeuralsurfError(
-                f"--texture needs a .glb or .obj output, not '{out}': PLY carries vertex "
-                "colours only"
-            )
-
-
-def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: bool) -> Path:
-    """RUN/mesh.glb: ``mesh`` (world coordinates) decimated to ``target_faces`` (when it has
-    more) and textured, and its preview RUN/mesh_texture.png beside a held-out photo."""
-    t0 = time.perf_counter()
-    target = target_faces if target_faces < len(mesh.faces) else None
-    textured = texture(r, mesh, target, size, progress=progress)
-    out = r.path / "mesh.glb"
-    save_mesh(textured, out)
-    preview(r, textured, r.path / PREVIEW)
-    print(
-        f"wrote {out}: {len(textured.faces)} faces, {size}^2 texture, "
-        f"{time.perf_counter() - t0:.1f} s"
-    )
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
     default = "mesh.glb" if args.texture else "mesh.ply"
     out = Path(args.output) if args.output else Path(args.run) / default
@@ -193,8 +93,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(out.parent)
     t0 = time.perf_counter()
     later = args.texture or args.target_faces is not None  # colours after decimation
-    mesh = run_mesh(
-        r,
+    mesh = r.mesh(
         resolution,
         args.block,
         args.colors and not later,

@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if not 64 <= args.resolution <= 1024:
         raise NeuralsurfError(f"--resolution must be between 64 and 1024, got {args.resolution}")
     require_viser()
-    from neuralsurf.train.run import open_run
+    from neuralsurf.run import open_run
     from neuralsurf.viewer.app import Viewer
     from neuralsurf.viewer.source import RunSource, training_cameras
 

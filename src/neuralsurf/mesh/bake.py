@@ -4,7 +4,7 @@ The mesh is taken back into the run's normalised frame, where the field lives, s
 (:mod:`neuralsurf.mesh.texture`), and mapped to the capture's world coordinates again.
 
     >>> from neuralsurf.mesh import save_mesh, texture
-    >>> from neuralsurf.train.run import open_run
+    >>> from neuralsurf.run import open_run
     >>> save_mesh(texture(open_run("runs/x"), target_faces=100_000), "runs/x/mesh.glb")
 """
 
@@ -33,7 +33,7 @@ from neuralsurf.mesh.texture import (
 )
 
 if TYPE_CHECKING:
-    from neuralsurf.train.run import Run
+    from neuralsurf.run import Run
 
 # Measured on Spot (bench/texture.py, 100k faces, 2048^2): "cameras" and "normal" score the
 # same within 0.01 dB at the 20 test views, and "normal" textures 13 % faster (54 vs 63 s).

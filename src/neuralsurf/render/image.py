@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from neuralsurf.chunks import Chunks
@@ -96,3 +97,16 @@ def depth_to_image(depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
         d = torch.zeros_like(depth)
     d = torch.where(valid, 1.0 - d, torch.zeros_like(d))
     return d[..., None].expand(*d.shape, 3)
+
+
+def shaded_normals(r: ImageRender, c2w: torch.Tensor) -> torch.Tensor:
+    """Grey Lambertian shading of the normals with a light at the camera, (H, W, 3)."""
+    view = -c2w[:3, 2].to(r.normal)
+    shade = (r.normal @ view).clamp(0, 1) * 0.8 + 0.2
+    shade = torch.where(r.opacity > 0.5, shade, torch.ones_like(shade))
+    return shade[..., None].expand(*shade.shape, 3)
+
+
+def to_uint8(img: torch.Tensor) -> np.ndarray:
+    """(H, W, C) floats in [0, 1] (clamped) as uint8."""
+    return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)

@@ -6,7 +6,7 @@ A checkpoint is a dict: ``model`` and ``optimizer`` state dicts, ``step``, ``sch
 (processes), ``config`` (the :class:`TrainConfig` as a dict), ``data`` (the
 :class:`DataSpec`), ``fingerprint`` (of the capture), ``scene`` (``n_images``, ``background``,
 ``background_color``, ``to_world``), ``occupancy`` (the grid's cells) and ``rng``
-(:func:`rng_state`). The trainer writes it; :mod:`neuralsurf.train.run` reads what a finished
+(:func:`rng_state`). The trainer writes it; :mod:`neuralsurf.run` reads what a finished
 run needs (config, data, scene, model, step, schedule_step).
 
 Writes go to a temporary file in the same folder, fsync, then rename: a reader never sees a

@@ -1,6 +1,6 @@
 """A model built from a config, and what the renderer needs of it at a step: the active hash
 levels as a mask, eps, the cos-annealing ratio (from :func:`neuralsurf.train.schedules.
-step_values`). Shared by the trainer and by :mod:`neuralsurf.train.run` (finished runs)."""
+step_values`). Shared by the trainer and by :mod:`neuralsurf.run` (finished runs)."""
 
 from __future__ import annotations
 

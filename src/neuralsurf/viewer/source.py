@@ -6,7 +6,7 @@ import threading
 
 from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.train.run import Run
+from neuralsurf.run import Run
 from neuralsurf.viewer.render import ModelView
 
 
