@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_rig, opengl, projection, write_rgb
+from builders import make_rig, projection, transforms_frames, write_images, write_rgb
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from PIL import Image
@@ -28,17 +28,13 @@ INTRINSICS = {"fl_x": 30.0, "fl_y": 32.0, "cx": 11.3, "cy": 9.1}
 
 
 def frames(n: int = 4) -> list[dict]:
-    return [
-        {"file_path": f"images/{i:03d}.png", "transform_matrix": opengl(RIG.c2w[i]).tolist()}
-        for i in range(n)
-    ]
+    return transforms_frames(RIG, range(n))
 
 
 def transforms(root: Path, data=None, file: str = "transforms.json", sizes: bool = False) -> Path:
     """A 4-view transforms capture. Without ``sizes`` the JSON has no w/h, so every image is read
     when the capture is loaded (and ``info`` sees bad image files)."""
-    for i in range(len(RIG)):
-        write_rgb(root / "images" / f"{i:03d}.png", W, H, seed=i)
+    write_images(root, RIG)
     if data is None:
         data = {**INTRINSICS, **({"w": W, "h": H} if sizes else {}), "frames": frames()}
     text = data if isinstance(data, str) else json.dumps(data)

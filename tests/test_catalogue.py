@@ -20,28 +20,24 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from conftest import make_rig, opengl, projection, write_rgb
+from builders import (
+    TINY_SCENE,
+    call,
+    make_rig,
+    projection,
+    snapshot,
+    sphere_mesh,
+    train_tiny,
+    write_rgb,
+    write_transforms_capture,
+)
 from PIL import Image
-from test_train import tiny_config
 
-from neuralsurf.cli import main
 from neuralsurf.mesh import save_mesh
-from neuralsurf.mesh.extract import Mesh
-from neuralsurf.train.trainer import DataSpec, Trainer
 
-SCENE = "synthetic:torus?views=8&size=16"
 RIG = make_rig(n=4)
 W, H = RIG.width, RIG.height
 INTRINSICS = {"fl_x": 30.0, "fl_y": 32.0, "cx": 11.3, "cy": 9.1, "w": W, "h": H}
-
-
-def train_tiny(folder: Path) -> Path:
-    """A run of three steps on a tiny synthetic torus (its SDF is still the initial sphere,
-    which has a surface to mesh), with a sphere as ``mesh.ply``."""
-    run = folder / "run"
-    Trainer(tiny_config(3), DataSpec(SCENE), run).fit(progress=False)
-    save_mesh(sphere(), run / "mesh.ply")
-    return run
 
 
 @pytest.fixture(scope="module")
@@ -49,24 +45,12 @@ def trained(tmp_path_factory) -> Path:
     return train_tiny(tmp_path_factory.mktemp("trained"))
 
 
-def sphere() -> Mesh:
-    m = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
-    return Mesh(m.vertices, m.faces)
-
-
 # -- builders of bad input: (case folder, trained run) -> argv ------------------------------
 
 
 def capture(root: Path, file: str = "transforms.json", n: int = 4, **top) -> Path:
     """A valid 4-view transforms capture (w, h given, so only fit reads the pixels)."""
-    for i in range(n):
-        write_rgb(root / "images" / f"{i:03d}.png", W, H, seed=i)
-    frames = [
-        {"file_path": f"images/{i:03d}.png", "transform_matrix": opengl(RIG.c2w[i]).tolist()}
-        for i in range(n)
-    ]
-    (root / file).write_text(json.dumps({**INTRINSICS, **top, "frames": frames}))
-    return root
+    return write_transforms_capture(root, RIG, intrinsics={**INTRINSICS, **top}, n=n, file=file)
 
 
 def edit_json(path: Path, change: Callable[[dict], None]) -> None:
@@ -150,7 +134,7 @@ def neus(root: Path, n_masks: int, mask_size: tuple[int, int] = (W, H)) -> Path:
 
 def output_is_a_file(tmp: Path, _run: Path) -> list[str]:
     (tmp / "taken").write_text("not a folder")
-    return ["fit", SCENE, "-o", str(tmp / "taken"), "--quiet"]
+    return ["fit", TINY_SCENE, "-o", str(tmp / "taken"), "--quiet"]
 
 
 def copy_run(tmp: Path, run: Path) -> Path:
@@ -261,7 +245,7 @@ def text_ply(tmp: Path) -> Path:
 
 
 def truncated_ply(tmp: Path) -> Path:
-    save_mesh(sphere(), tmp / "cut.ply")
+    save_mesh(sphere_mesh(), tmp / "cut.ply")
     data = (tmp / "cut.ply").read_bytes()
     return write_file(tmp, "cut.ply", data[: len(data) // 2])
 
@@ -369,14 +353,14 @@ CASES: dict[str, Case] = {
         fit_on(lambda root: neus(root, n_masks=4, mask_size=(W, H + 2))), ("001.png", "24x20")
     ),
     "fit: unknown preset": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--preset", "neuralangelo-huge"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--preset", "neuralangelo-huge"),
         ("--preset", "invalid choice: 'neuralangelo-huge'"),
     ),
     "fit: zero downscale": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--downscale", "0"), ("downscale", "got 0")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--downscale", "0"), ("downscale", "got 0")
     ),
     "fit: absurd downscale": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--downscale", "64"), ("--downscale 64", "16x16")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--downscale", "64"), ("--downscale 64", "16x16")
     ),
     "fit: missing capture": Case(
         lambda tmp, run: fit(tmp, tmp / "nowhere"), ("nowhere", "does not exist")
@@ -387,24 +371,24 @@ CASES: dict[str, Case] = {
     ),
     "fit: output is a file": Case(output_is_a_file, ("taken", "is a file")),
     "fit: no samples per ray": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "sampling.coarse=0"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "sampling.coarse=0"),
         ("sampling.coarse", "in [1, 1024], got 0"),
     ),
     "fit: negative rays per step": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "rays_per_step=-4"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "rays_per_step=-4"),
         ("rays_per_step", "got -4"),
     ),
     "fit: NaN sphere centre": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--center", "nan", "0", "0"), ("--center", "finite")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--center", "nan", "0", "0"), ("--center", "finite")
     ),
     "fit: infinite radius": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--radius", "inf"), ("--radius", "inf")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--radius", "inf"), ("--radius", "inf")
     ),
     "fit: NaN minutes": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--minutes", "nan"), ("--minutes", "nan")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--minutes", "nan"), ("--minutes", "nan")
     ),
     "fit: zero iterations": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--iterations", "0"), ("--iterations", "got 0")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--iterations", "0"), ("--iterations", "got 0")
     ),
     "fit: image width 0 in transforms.json": Case(
         fit_on(lambda root: capture(root, w=0)), ("transforms.json", "'w'", "got 0")
@@ -429,13 +413,13 @@ CASES: dict[str, Case] = {
         ("transforms.json", "OPENCV_FISHEYE", "undistort"),
     ),
     "fit: a 2^40 hash table": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "model.sdf.grid.log2_table=40"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "model.sdf.grid.log2_table=40"),
         ("model.sdf.grid.log2_table", "got 40"),
     ),
     "fit: a hash table larger than memory": Case(
         lambda tmp, run: fit(
             tmp,
-            SCENE,
+            TINY_SCENE,
             *("--set", "model.sdf.grid.log2_table=24", "--set", "model.sdf.grid.features=16"),
             *("--set", "model.sdf.grid.levels=32"),
         ),
@@ -444,40 +428,43 @@ CASES: dict[str, Case] = {
     "fit: C++ grid with analytical gradients": Case(
         lambda tmp, run: fit(
             tmp,
-            SCENE,
+            TINY_SCENE,
             *("--set", "model.sdf.grid.backend=cpp", "--set", "schedule.gradient=analytical"),
         ),
         ("model.sdf.grid.backend", "analytical"),
     ),
     "fit: validation downscale beyond the image": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "val_every=1", "--set", "val_downscale=1000"),
+        lambda tmp, run: fit(
+            tmp, TINY_SCENE, "--set", "val_every=1", "--set", "val_downscale=1000"
+        ),
         ("val_downscale", "1000", "16x16"),
     ),
     "fit: absurd mesh resolution": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "mesh_resolution=100000"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "mesh_resolution=100000"),
         ("mesh_resolution", "got 100000"),
     ),
     "fit: absurd mesh block": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "mesh_block=5000"), ("mesh_block", "got 5000")
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "mesh_block=5000"),
+        ("mesh_block", "got 5000"),
     ),
     "fit: negative fault learning-rate factor": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "fault_lr_factor=-3"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "fault_lr_factor=-3"),
         ("fault_lr_factor", "got -3"),
     ),
     "fit: negative eikonal weight": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "schedule.eikonal_weight=-1"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.eikonal_weight=-1"),
         ("schedule.eikonal_weight", "got -1"),
     ),
     "fit: zero hash levels": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "model.sdf.grid.levels=0"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "model.sdf.grid.levels=0"),
         ("model.sdf.grid.levels", "got 0"),
     ),
     "fit: NaN learning rate": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "schedule.lr=NaN"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.lr=NaN"),
         ("schedule.lr", "finite", "nan"),
     ),
     "fit: explore fraction above one": Case(
-        lambda tmp, run: fit(tmp, SCENE, "--set", "sampling.occupancy_explore=2"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "sampling.occupancy_explore=2"),
         ("sampling.occupancy_explore", "got 2"),
     ),
     "fit: --resume with --preset": Case(
@@ -595,24 +582,6 @@ CASES: dict[str, Case] = {
     ),
     "render: output is a file": Case(render_into_a_file, ("taken", "is a file")),
 }
-
-
-def snapshot(*roots: Path) -> dict[Path, tuple]:
-    """Every file and folder under roots, with size and modification time for files."""
-    out = {}
-    for root in roots:
-        for p in [root, *root.rglob("*")]:
-            st = p.stat()
-            out[p] = ("dir",) if p.is_dir() else (st.st_size, st.st_mtime_ns)
-    return out
-
-
-def call(argv: list[str]) -> int:
-    """The CLI in-process; argparse's usage errors exit through SystemExit."""
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
 
 
 def test_the_catalogue_is_large_and_covers_every_command():

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_train import tiny_config
+from tiny import tiny_config
 
 from neuralsurf.cli import main
 from neuralsurf.train.trainer import DataSpec, Trainer

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import look_at
+from builders import look_at
 from PIL import Image
 from tiny import TINY_SET
 

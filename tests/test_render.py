@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from torch import nn
+from builders import SAMPLING, sphere_model, state, tiny_model
 
-from neuralsurf.encoding.hashgrid import HashGridConfig
-from neuralsurf.field.background import BackgroundConfig
-from neuralsurf.field.color import ColorConfig
 from neuralsurf.field.model import ModelConfig, NeuralSurface
-from neuralsurf.field.sdf import SDFConfig
 from neuralsurf.render.image import render_view
 from neuralsurf.render.neus import (
     neus_alpha,
@@ -166,20 +162,8 @@ def test_sample_pdf_with_uniform_weights_is_uniform():
 
 # -- rendering through models --------------------------------------------------------------
 
-TINY = ModelConfig(
-    sdf=SDFConfig(
-        grid=HashGridConfig(4, 2, 12, 8, 64, backend="torch"), hidden=32, layers=1, feature_dim=8
-    ),
-    color=ColorConfig(hidden=16, layers=1, sh_degree=3),
-    background=BackgroundConfig(samples=8, freqs=4, hidden=16, layers=2),
-)
-SAMPLING = SamplingConfig(coarse=16, importance_rounds=2, importance=8)
 N_SAMPLES = 16 + 2 * 8
 BG = torch.tensor([0.2, 0.4, 0.9])
-
-
-def state(gradient_mode="tetra4", eps: float = 1.0 / 16) -> FieldState:
-    return FieldState(torch.tensor([1.0, 1.0, 0.0, 0.0]), eps, 1.0, gradient_mode)
 
 
 def rays() -> tuple[torch.Tensor, torch.Tensor]:
@@ -187,39 +171,6 @@ def rays() -> tuple[torch.Tensor, torch.Tensor]:
     o = torch.tensor([[0.0, 0.0, -3.0], [0.1, 0.2, -3.0], [0.0, 2.0, -3.0], [0.0, 0.0, 0.8]])
     d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
     return o, d
-
-
-def tiny_model(background: bool = False, appearance: int = 0) -> NeuralSurface:
-    torch.manual_seed(0)
-    cfg = ModelConfig(
-        sdf=TINY.sdf,
-        color=ColorConfig(hidden=16, layers=1, appearance_dim=appearance),
-        background=TINY.background,
-    )
-    return NeuralSurface(cfg, n_images=3, background=background)
-
-
-class AnalyticSphere(nn.Module):
-    """Stands in for the SDF network: exactly |x| - 0.5, and a zero feature."""
-
-    def __init__(self, feature_dim: int):
-        super().__init__()
-        self.feature_dim = feature_dim
-        self.grid = None
-
-    def forward(self, x, level_mask=None):
-        return x.norm(dim=-1) - 0.5, x.new_zeros(x.shape[0], self.feature_dim)
-
-    def sdf(self, x, level_mask=None):
-        return self.forward(x)[0]
-
-
-def sphere_model() -> NeuralSurface:
-    model = tiny_model()
-    model.sdf = AnalyticSphere(TINY.sdf.feature_dim)
-    with torch.no_grad():
-        model.variance.fill_(0.7)  # inv_s = e^7 ~ 1100: a sharp surface
-    return model
 
 
 def check_shapes(out, n_rays: int, n_samples: int) -> None:
@@ -327,6 +278,76 @@ def test_render_with_an_occupancy_grid():
         torch.testing.assert_close(out.rgb[i], BG, rtol=0, atol=0)
 
 
+def many_rays(n: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays from a ring of cameras at distance 3 towards points near the origin."""
+    g = torch.Generator().manual_seed(1)
+    o = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1) * 3.0
+    d = torch.nn.functional.normalize(0.4 * torch.randn(n, 3, generator=g) - o, dim=-1)
+    return o, d
+
+
+def test_pruning_that_keeps_every_sample_is_the_full_pass():
+    """prune_keep = 1 evaluates every valid sample: the same colours, weights and losses."""
+    model = tiny_model(background=True)
+    with torch.no_grad():
+        model.sdf.linears[0].weight[:, 3:].normal_(0.0, 0.1)
+    o, d = many_rays(64)
+    keys = torch.arange(64)
+    pruned = SamplingConfig(
+        coarse=16, importance_rounds=2, importance=8, prune_weight=0.5, prune_keep=1.0
+    )
+    full = render_rays(model, o, d, state(), SAMPLING, None, ray_keys=keys)
+    out = render_rays(model, o, d, state(), pruned, None, ray_keys=keys)
+    assert full.sample_weight is None
+    torch.testing.assert_close(out.sample_weight, out.valid.float(), rtol=0, atol=0)
+    for a, b in [(out.rgb, full.rgb), (out.weights, full.weights)]:
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # Samples outside the sphere are not evaluated at all (the full pass computes and masks them).
+    torch.testing.assert_close(
+        out.laplacian[full.valid], full.laplacian[full.valid], rtol=1e-5, atol=1e-6
+    )
+    assert torch.all(out.laplacian[~full.valid] == 0)
+    valid = full.valid[..., None].expand_as(full.gradient)
+    torch.testing.assert_close(out.gradient[valid], full.gradient[valid], rtol=1e-5, atol=1e-6)
+
+
+def test_pruning_evaluates_the_samples_near_the_surface_and_renders_the_same():
+    """On a sharp sphere a fraction of the samples carries the weight: the pruned pass
+    evaluates those (and a few others by chance) and renders what the full pass renders."""
+    model = sphere_model()
+    o, d = many_rays()
+    keys = torch.arange(len(o))
+    pruned = SamplingConfig(
+        coarse=16, importance_rounds=2, importance=8, prune_weight=1e-3, prune_keep=0.125
+    )
+    s = state(eps=1e-3)
+    full = render_rays(model, o, d, s, SAMPLING, BG, ray_keys=keys)
+    out = render_rays(model, o, d, s, pruned, BG, ray_keys=keys)
+    evaluated = out.sample_weight > 0
+    assert evaluated.float().mean() < 0.5 * full.valid.float().mean()
+    torch.testing.assert_close(out.rgb, full.rgb, atol=0.01, rtol=0)
+    torch.testing.assert_close(out.opacity, full.opacity, atol=0.01, rtol=0)
+    # The samples left out carried (almost) no weight; the ones kept by chance weigh 8x.
+    assert full.weights[~evaluated].max() < 0.01
+    chance = out.sample_weight[evaluated & (full.weights < 1e-4)]
+    assert len(chance) > 0 and torch.all((chance == 1.0) | (chance == 8.0))
+    # Only evaluated samples have gradients for the eikonal term.
+    assert torch.all(out.gradient[~evaluated] == 0)
+    g = out.gradient[evaluated].norm(dim=-1)
+    torch.testing.assert_close(g, torch.ones_like(g), atol=0.01, rtol=0)
+
+
+def test_pruning_is_for_training_only():
+    """Renders without jitter (validation, eval, meshing colours) evaluate every sample."""
+    model = sphere_model()
+    o, d = many_rays(32)
+    pruned = SamplingConfig(coarse=16, importance_rounds=2, importance=8, prune_weight=1e-3)
+    out = render_rays(model, o, d, state(eps=1e-3), pruned, BG, perturb=False)
+    ref = render_rays(model, o, d, state(eps=1e-3), SAMPLING, BG, perturb=False)
+    assert out.sample_weight is None
+    torch.testing.assert_close(out.rgb, ref.rgb, rtol=0, atol=0)
+
+
 def test_render_view_shapes_and_background():
     model = sphere_model()
     K = torch.tensor([[8.0, 0.0, 3.0], [0.0, 8.0, 2.5], [0.0, 0.0, 1.0]])
@@ -345,9 +366,8 @@ def test_render_view_shapes_and_background():
 def test_rays_that_cross_no_occupied_cell_show_the_background():
     """A chunk in which no ray crosses an occupied cell (e.g. a corner of a validation view)
     renders exactly the background and samples nothing."""
-    from neuralsurf.field.model import ModelConfig, NeuralSurface
     from neuralsurf.render.occupancy import OccupancyGrid
-    from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+    from neuralsurf.render.renderer import SamplingConfig, render_rays
 
     model = NeuralSurface(ModelConfig(), n_images=4, background=False)
     grid = OccupancyGrid(16)

@@ -20,9 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_catalogue import SCENE, call, snapshot, train_tiny
-from test_render import SAMPLING, sphere_model, state
-from test_train import TINY_SET
+from builders import SAMPLING, TINY_SCENE, call, snapshot, sphere_model, state, train_tiny
+from tiny import TINY_SET
 
 import neuralsurf.atomic
 from neuralsurf.atomic import atomic_write, atomic_write_bytes, check_writable
@@ -188,7 +187,7 @@ def test_check_writable(tmp_path, unwritable):
 
 
 def fit_args(run: Path) -> list[str]:
-    args = ["fit", SCENE, "-o", str(run), "--iterations", "2", "--quiet", "--no-mesh"]
+    args = ["fit", TINY_SCENE, "-o", str(run), "--iterations", "2", "--quiet", "--no-mesh"]
     for item in TINY_SET:
         args += ["--set", item]
     return args

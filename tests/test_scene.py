@@ -13,7 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import make_rig, neus_mask, scale_matrix
+from builders import make_rig, neus_mask, scale_matrix
 from PIL import Image
 
 from neuralsurf import NeuralsurfError, load_scene

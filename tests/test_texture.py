@@ -14,7 +14,7 @@ import pygltflib
 import pytest
 import torch
 import trimesh
-from conftest import look_at
+from builders import look_at
 from PIL import Image
 from tiny import TINY_SET
 

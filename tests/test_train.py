@@ -9,13 +9,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny import TINY_SET
+from tiny import TINY_SET, tiny_config
 
 from neuralsurf.cli import main
-from neuralsurf.encoding.hashgrid import HashGridConfig
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.field.color import ColorConfig
-from neuralsurf.render.renderer import SamplingConfig
 from neuralsurf.train.checkpoint import load_checkpoint
 from neuralsurf.train.config import (
     TrainConfig,
@@ -140,31 +137,6 @@ def test_apply_overrides_rejects_wrong_types(override, message):
 
 
 # -- training ------------------------------------------------------------------------------
-
-
-def tiny_config(iterations: int = 30, **schedule) -> TrainConfig:
-    """neuralangelo-fast shrunk to a few milliseconds per step."""
-    cfg = preset("neuralangelo-fast")
-    cfg.model.sdf.grid = HashGridConfig(
-        levels=4, features=2, log2_table=12, min_res=8, max_res=32, backend="torch"
-    )
-    cfg.model.sdf.hidden, cfg.model.sdf.feature_dim = 32, 16
-    cfg.model.color = ColorConfig(hidden=32, layers=1, sh_degree=2)
-    cfg.sampling = SamplingConfig(coarse=16, importance_rounds=1, importance=8)
-    cfg.rays_per_step = 128
-    cfg.schedule = dataclasses.replace(
-        cfg.schedule,
-        iterations=iterations,
-        warmup=5,
-        level_steps=10,
-        init_active_levels=2,
-        curvature_warmup=10,
-        **schedule,
-    )
-    cfg.device = "cpu"
-    cfg.log_every, cfg.val_every, cfg.checkpoint_every = 1, 0, 0
-    cfg.mesh_resolution = 32
-    return cfg
 
 
 def read_log(run: Path) -> list[dict]:

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import make_rig, opengl, write_rgb
+from builders import make_rig, write_rgb, write_transforms_capture
 from tiny import TINY_SET
 
 from neuralsurf.cli import main
@@ -106,15 +106,8 @@ def test_process_removes_what_a_killed_run_left(tmp_path):
 
 def capture(root: Path, seed: int) -> Path:
     rig = make_rig(n=4)
-    for i in range(4):
-        write_rgb(root / "images" / f"{i:03d}.png", rig.width, rig.height, seed=seed + i)
-    frames = [
-        {"file_path": f"images/{i:03d}.png", "transform_matrix": opengl(rig.c2w[i]).tolist()}
-        for i in range(4)
-    ]
     intr = {"fl_x": 30.0, "fl_y": 30.0, "cx": 12.0, "cy": 9.0, "w": rig.width, "h": rig.height}
-    (root / "transforms.json").write_text(json.dumps({**intr, "frames": frames}))
-    return root
+    return write_transforms_capture(root, rig, intrinsics=intr, seed=seed)
 
 
 def test_resume_from_another_folder_trains_on_the_same_capture(tmp_path, monkeypatch, capsys):

@@ -1,5 +1,6 @@
-"""Settings that shrink neuralangelo-fast to milliseconds per step, for command-line tests
-(``--set`` items; also read by the torchrun worker ``ddp_worker.py``)."""
+"""Settings that shrink neuralangelo-fast to milliseconds per step: as a config for tests
+that build a Trainer (:func:`tiny_config`), and as ``--set`` items for command-line tests
+(also read by the torchrun worker ``ddp_worker.py``)."""
 
 TINY_SET = [
     "model.sdf.grid.levels=4",
@@ -46,4 +47,36 @@ def ddp_config(iterations: int):
 
     cfg = apply_overrides(preset("neuralangelo-fast"), DDP_SET)
     cfg.schedule.iterations = iterations
+    return cfg
+
+
+def tiny_config(iterations: int = 30, **schedule):
+    """neuralangelo-fast shrunk to a few milliseconds per step."""
+    import dataclasses
+
+    from neuralsurf.encoding.hashgrid import HashGridConfig
+    from neuralsurf.field.color import ColorConfig
+    from neuralsurf.render.renderer import SamplingConfig
+    from neuralsurf.train.presets import preset
+
+    cfg = preset("neuralangelo-fast")
+    cfg.model.sdf.grid = HashGridConfig(
+        levels=4, features=2, log2_table=12, min_res=8, max_res=32, backend="torch"
+    )
+    cfg.model.sdf.hidden, cfg.model.sdf.feature_dim = 32, 16
+    cfg.model.color = ColorConfig(hidden=32, layers=1, sh_degree=2)
+    cfg.sampling = SamplingConfig(coarse=16, importance_rounds=1, importance=8)
+    cfg.rays_per_step = 128
+    cfg.schedule = dataclasses.replace(
+        cfg.schedule,
+        iterations=iterations,
+        warmup=5,
+        level_steps=10,
+        init_active_levels=2,
+        curvature_warmup=10,
+        **schedule,
+    )
+    cfg.device = "cpu"
+    cfg.log_every, cfg.val_every, cfg.checkpoint_every = 1, 0, 0
+    cfg.mesh_resolution = 32
     return cfg
