@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 import torch
 from PIL import Image
@@ -13,7 +14,6 @@ from PIL import Image
 import neuralsurf
 from neuralsurf.data import colmap
 from neuralsurf.data.cameras import project
-from neuralsurf.data.colmap import ColmapCamera, ColmapImage, ColmapModel, ColmapPoints
 from neuralsurf.data.load import detect_format, load_capture
 from neuralsurf.errors import NeuralsurfError
 
@@ -44,38 +44,59 @@ def write_images(folder: Path, names: list[str], size: tuple[int, int] = (W, H))
         Image.fromarray(pixels).save(folder / name)
 
 
+def camera(model: str = "PINHOLE", params=(FX, FY, CX, CY), camera_id: int = 1):
+    return pycolmap.Camera(model=model, width=W, height=H, params=list(params), camera_id=camera_id)
+
+
 def make_model(
     c2w: np.ndarray,
-    camera: ColmapCamera | None = None,
+    cam: pycolmap.Camera | None = None,
     names: list[str] | None = None,
-) -> ColmapModel:
-    """One shared camera; image ids run backwards so loading must sort by name."""
-    camera = camera or ColmapCamera(1, "PINHOLE", W, H, np.array([FX, FY, CX, CY]))
+) -> pycolmap.Reconstruction:
+    """One shared camera; image ids run backwards so loading must sort by name.
+
+    Every image sees the 20 points at its keypoints 0..19; keypoint 20 is not triangulated.
+    """
+    cam = cam or camera()
     names = names or [f"{i:03d}.png" for i in range(len(c2w))]
-    images = {}
-    for i, (m, name) in enumerate(zip(c2w, names, strict=True)):
-        im = ColmapImage.from_c2w(len(c2w) - i, m, camera.id, name)
-        im.xys = np.array([[1.5, 2.5], [3.25, 4.0]])
-        im.point3d_ids = np.array([0, -1], np.int64)
-        images[im.id] = im
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
     rng = np.random.default_rng(1)
     m = 20
-    points = ColmapPoints(
-        ids=np.arange(m, dtype=np.int64),
-        xyz=rng.normal(size=(m, 3)) * 0.3,
-        rgb=rng.integers(0, 255, (m, 3), dtype=np.uint8),
-        error=rng.random(m),
-        tracks=[np.array([[1, 0], [2, 0]], np.int32) for _ in range(m)],
-    )
-    return ColmapModel({camera.id: camera}, images, points)
+    for i, (pose, name) in enumerate(zip(c2w, names, strict=True)):
+        image = pycolmap.Image(name=name, camera_id=cam.camera_id, image_id=len(c2w) - i)
+        keypoints = rng.random((m + 1, 2)) * (W, H)
+        image.points2D = pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in keypoints])
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.linalg.inv(pose)[:3]))
+    for k in range(m):
+        track = pycolmap.Track()
+        for image_id in rec.images:
+            track.add_element(image_id, k)
+        rgb = rng.integers(0, 255, 3, dtype=np.uint8)
+        rec.add_point3D(rng.normal(size=3) * 0.3, track, rgb)
+    return rec
+
+
+def write_model(
+    folder: Path, rec: pycolmap.Reconstruction, binary: bool = False, legacy: bool = False
+) -> None:
+    """Write with pycolmap; ``legacy`` drops the rigs and frames files COLMAP 3.12 added."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (rec.write_binary if binary else rec.write_text)(folder)
+    if legacy:
+        for name in ("rigs", "frames"):
+            (folder / f"{name}{'.bin' if binary else '.txt'}").unlink()
 
 
 def colmap_project(
-    root: Path, model: ColmapModel, binary: bool = False, model_dir: str = "sparse/0"
+    root: Path,
+    model: pycolmap.Reconstruction,
+    binary: bool = False,
+    model_dir: str = "sparse/0",
+    legacy: bool = False,
 ) -> Path:
-    write = colmap.write_binary_model if binary else colmap.write_text_model
-    write(root / model_dir, model)
-    write_images(root / "images", [im.name for im in model.images.values()])
+    write_model(root / model_dir, model, binary, legacy)
+    write_images(root / "images", sorted(im.name for im in model.images.values()))
     return root
 
 
@@ -124,18 +145,20 @@ def test_projection_matches_hand_computation(tmp_path: Path) -> None:
     # Image a: R = I, t = (0, 0, 5): the camera sits at z = -5 looking along +z.
     # Image b: 90 degrees about y, R = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], same t.
     s = np.sqrt(0.5)
-    cam = ColmapCamera(1, "PINHOLE", W, H, np.array([FX, FY, CX, CY]))
-    opencv = ColmapCamera(2, "OPENCV", W, H, np.array([FX, FY, CX, CY, 0.1, 0.01, 0.001, 0.002]))
-    empty = (np.zeros((0, 2)), np.zeros(0, np.int64))
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(camera())
+    opencv = (FX, FY, CX, CY, 0.1, 0.01, 0.001, 0.002)
+    rec.add_camera_with_trivial_rig(camera("OPENCV", opencv, camera_id=2))
     t = np.array([0.0, 0.0, 5.0])
-    images = {
-        1: ColmapImage(1, np.array([1.0, 0, 0, 0]), t, 1, "a.png", *empty),
-        2: ColmapImage(2, np.array([s, 0, s, 0]), t, 1, "b.png", *empty),
-        3: ColmapImage(3, np.array([1.0, 0, 0, 0]), t, 2, "c.png", *empty),
-    }
-    colmap.write_text_model(
-        tmp_path / "sparse", ColmapModel({1: cam, 2: opencv}, images, ColmapPoints.empty())
-    )
+    for image_id, xyzw, camera_id, name in (
+        (1, [0, 0, 0, 1.0], 1, "a.png"),
+        (2, [0, s, 0, s], 1, "b.png"),
+        (3, [0, 0, 0, 1.0], 2, "c.png"),
+    ):
+        image = pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array(xyzw)), t)
+        rec.add_image_with_trivial_frame(image, pose)
+    write_model(tmp_path / "sparse", rec)
     write_images(tmp_path / "images", ["a.png", "b.png", "c.png"])
     cap = colmap.load(tmp_path)
     K = torch.from_numpy(cap.K)
@@ -165,30 +188,39 @@ def test_projection_matches_hand_computation(tmp_path: Path) -> None:
     torch.testing.assert_close(uv, torch.tensor(expected, dtype=torch.float64))
 
 
-def test_binary_and_text_models_load_identically(tmp_path: Path) -> None:
-    model = make_model(ring_c2w(4))
-    model.cameras[1] = ColmapCamera(
-        1, "OPENCV", W, H, np.array([FX, FY, CX, CY, 0.1, -0.02, 1e-3, -2e-3])
-    )
-    txt = colmap_project(tmp_path / "txt", model)
-    bin_ = colmap_project(tmp_path / "bin", model, binary=True)
+@pytest.mark.parametrize("legacy", [False, True])
+def test_binary_and_text_models_load_identically(tmp_path: Path, legacy: bool) -> None:
+    # legacy: the layout before COLMAP 3.12, without rigs and frames files.
+    c2w = ring_c2w(4)
+    model = make_model(c2w, camera("OPENCV", (FX, FY, CX, CY, 0.1, -0.02, 1e-3, -2e-3)))
+    txt = colmap_project(tmp_path / "txt", model, legacy=legacy)
+    bin_ = colmap_project(tmp_path / "bin", model, binary=True, legacy=legacy)
     assert (bin_ / "sparse/0/images.bin").is_file() and not (bin_ / "sparse/0/images.txt").exists()
+    assert (bin_ / "sparse/0/rigs.bin").exists() != legacy
 
     a, b = colmap.read_model(txt / "sparse/0"), colmap.read_model(bin_ / "sparse/0")
     for m in (a, b):
-        assert m.cameras.keys() == model.cameras.keys() and m.images.keys() == model.images.keys()
-        for key, cam in model.cameras.items():
-            assert (m.cameras[key].model, m.cameras[key].width) == (cam.model, cam.width)
-            np.testing.assert_array_equal(m.cameras[key].params, cam.params)
-        for key, im in model.images.items():
-            got = m.images[key]
-            assert (got.name, got.camera_id) == (im.name, im.camera_id)
-            for field in ("qvec", "tvec", "xys", "point3d_ids"):
-                np.testing.assert_array_equal(getattr(got, field), getattr(im, field))
-        for field in ("ids", "xyz", "rgb", "error"):
-            np.testing.assert_array_equal(getattr(m.points, field), getattr(model.points, field))
-        for got, want in zip(m.points.tracks, model.points.tracks, strict=True):
-            np.testing.assert_array_equal(got, want)
+        assert m.cameras.keys() == {1} and m.images.keys() == {1, 2, 3, 4}
+        assert (m.cameras[1].model, m.cameras[1].width, m.cameras[1].height) == ("OPENCV", W, H)
+        np.testing.assert_array_equal(m.cameras[1].params, model.cameras[1].params)
+        for i in range(4):
+            got, want = m.images[4 - i], model.images[4 - i]
+            assert (got.name, got.camera_id) == (f"{i:03d}.png", 1)
+            np.testing.assert_allclose(got.c2w(), c2w[i], atol=1e-12)
+            np.testing.assert_array_equal(got.xys, [p.xy for p in want.points2D])
+            np.testing.assert_array_equal(got.point3d_ids, [*range(1, 21), -1])
+        assert sorted(m.points.ids) == sorted(model.points3D) == list(range(1, 21))
+        for i, point_id in enumerate(m.points.ids.tolist()):
+            point = model.points3D[point_id]
+            np.testing.assert_array_equal(m.points.xyz[i], point.xyz)
+            np.testing.assert_array_equal(m.points.rgb[i], point.color)
+            track = sorted(map(tuple, m.points.tracks[i].tolist()))
+            assert track == [(image_id, point_id - 1) for image_id in (1, 2, 3, 4)]
+    for key in a.images:
+        for field in ("qvec", "tvec", "xys", "point3d_ids"):
+            np.testing.assert_array_equal(
+                getattr(a.images[key], field), getattr(b.images[key], field)
+            )
 
     ca, cb = colmap.load(txt), colmap.load(bin_)
     assert ca.names == cb.names and ca.source == "sparse/0/images.txt"
@@ -214,8 +246,8 @@ def test_binary_and_text_models_load_identically(tmp_path: Path) -> None:
 )
 @pytest.mark.parametrize("binary", [False, True])
 def test_camera_models(tmp_path: Path, model, params, K, dist, binary: bool) -> None:
-    camera = ColmapCamera(7, model, W, H, np.array(params, np.float64))
-    cap = colmap.load(colmap_project(tmp_path, make_model(ring_c2w(2), camera), binary))
+    cam = camera(model, params, camera_id=7)
+    cap = colmap.load(colmap_project(tmp_path, make_model(ring_c2w(2), cam), binary))
     fx, fy, cx, cy = K
     np.testing.assert_allclose(
         cap.K, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])[None].repeat(2, 0)
@@ -237,14 +269,14 @@ def test_layouts(tmp_path: Path) -> None:
     assert len(colmap.load(b / "sparse" / "0").names) == 3
     assert len(colmap.load(a / "sparse").names) == 3
     # A bare model folder with its images in an explicit folder elsewhere.
-    colmap.write_text_model(tmp_path / "model", model)
+    write_model(tmp_path / "model", model)
     write_images(tmp_path / "elsewhere", [im.name for im in model.images.values()])
     with pytest.raises(NeuralsurfError, match="no images folder"):
         colmap.load(tmp_path / "model")
     cap = colmap.load(tmp_path / "model", images_dir=tmp_path / "elsewhere")
     assert cap.image_paths[0] == tmp_path / "elsewhere" / "000.png"
     # Several models: sparse/0 is used and the others are mentioned.
-    colmap.write_text_model(b / "sparse" / "1", model)
+    write_model(b / "sparse" / "1", model)
     assert any("sparse/ holds 2 models" in n for n in colmap.load(b).notes)
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -258,14 +290,22 @@ def test_missing_points_file_gives_no_points(tmp_path: Path) -> None:
     assert cap.points is None and any("no 3D points" in n for n in cap.notes)
 
 
+@pytest.mark.parametrize("model", [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"])
 @pytest.mark.parametrize("binary", [False, True])
-def test_unsupported_camera_model(tmp_path: Path, binary: bool) -> None:
-    params = np.array([FX, FY, CX, CY, 0.1, 0.0, 0.0, 0.0])
-    camera = ColmapCamera(3, "OPENCV_FISHEYE", W, H, params)
-    root = colmap_project(tmp_path, make_model(ring_c2w(2), camera), binary)
-    name = "cameras.bin" if binary else "cameras.txt"
-    with pytest.raises(NeuralsurfError, match=rf"{name}.*camera 3 .*OPENCV_FISHEYE"):
-        load_capture(root)
+def test_every_pycolmap_camera_model_loads_or_is_refused_by_name(
+    tmp_path: Path, model: str, binary: bool
+) -> None:
+    # The hand-written reader took SIMPLE_DIVISION (id 12) and later models for corrupt files.
+    cam = pycolmap.Camera.create_from_model_id(
+        3, pycolmap.CameraModelId.__members__[model], FX, W, H
+    )
+    root = colmap_project(tmp_path, make_model(ring_c2w(2), cam), binary)
+    if model in colmap.SUPPORTED:
+        np.testing.assert_allclose(load_capture(root).K[0], cam.calibration_matrix())
+    else:
+        name = "cameras.bin" if binary else "cameras.txt"
+        with pytest.raises(NeuralsurfError, match=rf"{name}': camera 3 uses the {model} model"):
+            load_capture(root)
 
 
 @pytest.mark.parametrize("keep", [0, 4, 8, 30, -1])
@@ -296,16 +336,27 @@ def test_corrupt_binary_files(tmp_path: Path) -> None:
     images.write_bytes(images.read_bytes()[:-10])
     with pytest.raises(NeuralsurfError, match=r"images\.bin' is truncated"):
         colmap.load(root)
-    colmap.write_binary_model(root / "sparse/0", make_model(ring_c2w(2)))
+    write_model(root / "sparse/0", make_model(ring_c2w(2)), binary=True)
+    # pycolmap itself would read this one for minutes (garbage track lengths past the end).
     points = root / "sparse/0/points3D.bin"
     points.write_bytes(points.read_bytes()[:100])
     with pytest.raises(NeuralsurfError, match=r"points3D\.bin' is truncated"):
+        colmap.load(root)
+    for name in ("rigs", "frames"):
+        write_model(root / "sparse/0", make_model(ring_c2w(2)), binary=True)
+        path = root / f"sparse/0/{name}.bin"
+        path.write_bytes(path.read_bytes()[:-1])
+        with pytest.raises(NeuralsurfError, match=rf"{name}\.bin' is truncated"):
+            colmap.load(root)
+    write_model(root / "sparse/0", make_model(ring_c2w(2)), binary=True)
+    images.write_bytes(images.read_bytes().replace(b"001.png", b"\xff01.png"))
+    with pytest.raises(NeuralsurfError, match=r"images\.bin' is corrupt: the name of .* UTF-8"):
         colmap.load(root)
 
 
 def test_missing_images(tmp_path: Path) -> None:
     root = tmp_path / "project"
-    colmap.write_text_model(root / "sparse/0", make_model(ring_c2w(2)))
+    write_model(root / "sparse/0", make_model(ring_c2w(2)))
     with pytest.raises(NeuralsurfError, match=r"sparse/0': no images folder"):
         load_capture(root)
     with pytest.raises(NeuralsurfError, match="the images folder does not exist"):
@@ -316,20 +367,45 @@ def test_missing_images(tmp_path: Path) -> None:
 
 
 def test_bad_text_and_inconsistent_models(tmp_path: Path) -> None:
-    root = colmap_project(tmp_path, make_model(ring_c2w(2)))
+    # Hand-edited text models, in the layout before COLMAP 3.12 (no rigs and frames files).
+    root = colmap_project(tmp_path, make_model(ring_c2w(2)), legacy=True)
     cams = root / "sparse/0/cameras.txt"
+    bad_params = r"cameras\.txt': COLMAP cannot read it: a camera has the wrong number of param"
     cams.write_text("# comment\n1 PINHOLE 16 12 20 21 8.2\n")
-    with pytest.raises(NeuralsurfError, match=r"cameras\.txt' \(line 2\).*needs 4 parameters"):
+    with pytest.raises(NeuralsurfError, match=bad_params):
         colmap.load(root)
     cams.write_text("1 PINHOLE 16 12 20 21 8.2 abc\n")
-    with pytest.raises(NeuralsurfError, match=r"cameras\.txt' \(line 1\).*must be numbers"):
+    with pytest.raises(NeuralsurfError, match=bad_params):
+        colmap.load(root)
+    cams.write_text("1 PINHOLE\n")
+    with pytest.raises(NeuralsurfError, match=r"cameras\.txt'.*missing or non-numeric fields"):
+        colmap.load(root)
+    cams.write_text("1 NOT_A_MODEL 16 12 20 21 8.2 5.9\n")
+    with pytest.raises(NeuralsurfError, match=r"cameras\.txt'.*unknown model"):
         colmap.load(root)
     cams.write_text("2 PINHOLE 16 12 20 21 8.2 5.9\n")
-    with pytest.raises(NeuralsurfError, match=r"images\.txt'.*uses camera 1"):
+    with pytest.raises(NeuralsurfError, match=r"images\.txt'.*an image uses camera 1, which"):
         colmap.load(root)
     cams.write_text("1 PINHOLE 16 12 20 21 8.2 5.9\n2 PINHOLE 32 24 20 21 8.2 5.9\n")
     images = root / "sparse/0/images.txt"
-    lines = images.read_text().splitlines()
-    images.write_text("\n".join(lines).replace(" 1 001.png", " 2 001.png") + "\n")
+    good = images.read_text()
+    images.write_text(good.replace(" 1 001.png", " 2 001.png"))
     with pytest.raises(NeuralsurfError, match=r"cameras\.txt'.*different sizes.*32x24"):
+        colmap.load(root)
+    images.write_text(good.replace(" 1 001.png", " one 001.png"))
+    with pytest.raises(NeuralsurfError, match=r"images\.txt'.*missing or non-numeric fields"):
+        colmap.load(root)
+    first, *rest = (line for line in good.splitlines() if line and not line.startswith("#"))
+    zero = " ".join([first.split()[0], "0 0 0 0", *first.split()[5:]])
+    images.write_text("\n".join([zero, *rest]) + "\n")
+    with pytest.raises(NeuralsurfError, match=r"images\.txt'.*invalid rotation qvec \[0"):
+        colmap.load(root)
+    images.write_text(good)
+    points = root / "sparse/0/points3D.txt"
+    tracks = points.read_text()
+    points.write_text(tracks + "99 0 0 0 1 2 3 0.5 7 0\n")
+    with pytest.raises(NeuralsurfError, match=r"points3D\.txt': .*Image with ID 7 does not exist"):
+        colmap.load(root)
+    points.write_text(tracks + "99 0 0 0 1 2 3 0.5 1 0\n")  # keypoint 0 of image 1 sees point 1
+    with pytest.raises(NeuralsurfError, match=r"points3D\.txt': .*gives to another 3D point"):
         colmap.load(root)

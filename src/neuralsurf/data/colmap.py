@@ -1,15 +1,22 @@
-"""COLMAP sparse models: ``cameras``, ``images`` and ``points3D`` as ``.bin`` or ``.txt``.
+"""COLMAP sparse models, read by pycolmap: ``cameras``, ``images`` and ``points3D`` as ``.bin``
+or ``.txt``, with the ``rigs`` and ``frames`` files COLMAP 3.12 and later write beside them.
 
 Layouts found by :func:`detect`: a project folder with ``sparse/0/`` (or ``sparse/``) and
 ``images/``, or a model folder itself, whose images are in ``images/`` inside it, ``../images``
 beside it, or ``../../images`` for ``project/sparse/N``. Binary files are preferred over text
-when both are present.
+when both are present; a missing ``points3D`` file means a model without points.
+
+pycolmap decodes every camera model COLMAP knows. It trusts the counts in a binary file, though:
+a truncated or garbled file makes it read past the end, return zeros, or loop for minutes. So
+:func:`check_binary` first checks that a binary file's records add up to its size, and any error
+pycolmap raises becomes one line naming the file it comes from (:func:`read_model`).
 
 COLMAP poses are world-to-camera (``R`` from the unit quaternion ``qvec = (w, x, y, z)``, then
 ``t``) in OpenCV axes, so ``c2w = [[R^T, -R^T t], [0, 1]]``. COLMAP's pixel convention (the
 centre of the top-left pixel is (0.5, 0.5)) is the one neuralsurf uses, so principal points
-are taken as they are. Supported camera models and how their parameters map to ``K`` and the
-``(k1, k2, k3, k4, p1, p2)`` distortion vector of :mod:`neuralsurf.data.cameras`:
+are taken as they are. The camera models ray generation can trace and how their parameters map
+to ``K`` and the ``(k1, k2, k3, k4, p1, p2)`` distortion vector of :mod:`neuralsurf.data.cameras`
+(the others, fisheye ones included, are refused by name):
 
 ==============  =========================  ===========================
 model           params                     distortion
@@ -26,40 +33,35 @@ The format is documented at https://colmap.github.io/format.html.
 
 from __future__ import annotations
 
+import re
 import struct
+import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 from scipy.spatial.transform import Rotation
 
 from neuralsurf.data.scene import Capture
 from neuralsurf.errors import NeuralsurfError, where
 
-# Every COLMAP model as (id, name, number of params): binary files need the count to read past
-# a camera, and errors should name the model even when neuralsurf cannot use it.
-MODELS: tuple[tuple[int, str, int], ...] = (
-    (0, "SIMPLE_PINHOLE", 3),
-    (1, "PINHOLE", 4),
-    (2, "SIMPLE_RADIAL", 4),
-    (3, "RADIAL", 5),
-    (4, "OPENCV", 8),
-    (5, "OPENCV_FISHEYE", 8),
-    (6, "FULL_OPENCV", 12),
-    (7, "FOV", 5),
-    (8, "SIMPLE_RADIAL_FISHEYE", 4),
-    (9, "RADIAL_FISHEYE", 5),
-    (10, "THIN_PRISM_FISHEYE", 12),
-    (11, "RAD_TAN_THIN_PRISM_FISHEYE", 16),
-)
-MODEL_NAMES = {i: name for i, name, _ in MODELS}
-MODEL_IDS = {name: i for i, name, _ in MODELS}
-NUM_PARAMS = {name: n for _, name, n in MODELS}
 SUPPORTED = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-FILES = ("cameras", "images", "points3D")
+# The files of a model in the order they depend on each other: each prefix reads on its own
+# (the rest absent, or empty where pycolmap needs the file), which traces an error to a file.
+FILES = ("cameras", "rigs", "frames", "images", "points3D")
+NEEDED = ("cameras", "images", "points3D")
+# pycolmap raises these for a file it cannot read (MemoryError: a garbage count it allocates).
+_PYCOLMAP_ERRORS = (ValueError, IndexError, RuntimeError, MemoryError)
 
-_POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
-_TRACK = np.dtype([("image_id", "<i4"), ("point2d_idx", "<i4")])
+
+# COLMAP model id -> number of parameters, for every model this pycolmap knows.
+NUM_PARAMS = {
+    int(model): len(pycolmap.Camera.create_from_model_id(0, model, 1.0, 1, 1).params)
+    for model in pycolmap.CameraModelId.__members__.values()
+    if model != pycolmap.CameraModelId.INVALID
+}
 
 
 @dataclass
@@ -84,20 +86,6 @@ class ColmapImage:
     name: str  # path relative to the images folder
     xys: np.ndarray  # (K, 2) float64 keypoint pixel coordinates
     point3d_ids: np.ndarray  # (K,) int64, -1 where the keypoint is not triangulated
-
-    @staticmethod
-    def from_c2w(image_id: int, c2w: np.ndarray, camera_id: int, name: str) -> ColmapImage:
-        """An image without keypoints from a (4, 4) OpenCV camera-to-world matrix."""
-        w2c = np.linalg.inv(np.asarray(c2w, np.float64))
-        return ColmapImage(
-            id=image_id,
-            qvec=rotmat_to_qvec(w2c[:3, :3]),
-            tvec=w2c[:3, 3].copy(),
-            camera_id=camera_id,
-            name=name,
-            xys=np.zeros((0, 2)),
-            point3d_ids=np.zeros(0, np.int64),
-        )
 
     def c2w(self) -> np.ndarray:
         """(4, 4) camera-to-world, OpenCV axes."""
@@ -159,7 +147,7 @@ def rotmat_to_qvec(r: np.ndarray) -> np.ndarray:
 def _model_ext(folder: Path) -> str | None:
     """The extension of the cameras and images files in ``folder`` (binary first), or None."""
     for ext in (".bin", ".txt"):
-        if all((folder / f"{name}{ext}").is_file() for name in FILES[:2]):
+        if all((folder / f"{name}{ext}").is_file() for name in ("cameras", "images")):
             return ext
     return None
 
@@ -195,11 +183,11 @@ def _images_dir(path: Path, model_dir: Path) -> Path:
     return found
 
 
-# --- reading ----------------------------------------------------------------------------------
+# --- reading ---------------------------------------------------------------------------------
 
 
-class _Bytes:
-    """Sequential reads from a binary model file that fail naming the file, not struct.error."""
+class _Records:
+    """Steps over the records of a binary model file, checking only that their sizes add up."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -216,22 +204,22 @@ class _Bytes:
                 f"offset {self.pos} but the file has {len(self.data)}"
             )
 
-    def need_records(self, count: int, min_size: int, what: str) -> None:
-        """Reject a record count the rest of the file cannot hold (a garbage count)."""
-        self._need(count * min_size, f"{count} {what}")
-
-    def unpack(self, fmt: str, what: str) -> tuple:
+    def take(self, fmt: str, what: str) -> tuple:
         size = struct.calcsize(fmt)
         self._need(size, what)
         out = struct.unpack_from(fmt, self.data, self.pos)
         self.pos += size
         return out
 
-    def array(self, dtype: np.dtype, count: int, what: str) -> np.ndarray:
-        self._need(dtype.itemsize * count, what)
-        out = np.frombuffer(self.data, dtype, count, self.pos).copy()
-        self.pos += dtype.itemsize * count
-        return out
+    def skip(self, size: int, what: str) -> None:
+        self._need(size, what)
+        self.pos += size
+
+    def count(self, min_size: int, what: str) -> int:
+        """A record count, rejected when the rest of the file cannot hold that many records."""
+        (n,) = self.take("<Q", f"the {what} count")
+        self._need(n * min_size, f"{n} {what}s")
+        return n
 
     def string(self, what: str) -> str:
         end = self.data.find(b"\0", self.pos)
@@ -256,181 +244,176 @@ class _Bytes:
             )
 
 
-def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
-    f = _Bytes(path)
-    (n,) = f.unpack("<Q", "the camera count")
-    f.need_records(n, struct.calcsize("<iiQQ"), "cameras")
-    cameras = {}
+def _check_cameras(f: _Records) -> None:
+    n = f.count(24, "camera")
     for i in range(n):
         what = f"camera {i + 1} of {n}"
-        cam_id, model_id, width, height = f.unpack("<iiQQ", what)
-        if model_id not in MODEL_NAMES:
+        cam_id, model_id, _, _ = f.take("<iiQQ", what)
+        if model_id not in NUM_PARAMS:
             raise NeuralsurfError(
-                f"{where(path)}: camera {cam_id} has unknown model id {model_id} "
+                f"{where(f.path)}: camera {cam_id} has unknown model id {model_id} "
                 "(corrupt file or a newer COLMAP)"
             )
-        model = MODEL_NAMES[model_id]
-        params = np.array(f.unpack(f"<{NUM_PARAMS[model]}d", what))
-        cameras[cam_id] = ColmapCamera(cam_id, model, width, height, params)
-    f.finish()
-    return cameras
+        f.skip(8 * NUM_PARAMS[model_id], what)
 
 
-def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
-    f = _Bytes(path)
-    (n,) = f.unpack("<Q", "the image count")
-    f.need_records(n, struct.calcsize("<i7di") + 9, "images")
-    images = {}
+def _check_rigs(f: _Records) -> None:
+    n = f.count(8, "rig")
+    for i in range(n):
+        what = f"rig {i + 1} of {n}"
+        _, sensors = f.take("<II", what)
+        if sensors:
+            f.skip(8, what)  # the reference sensor (type, id), posed by definition
+        for _ in range(sensors - 1):
+            f.skip(8, what)
+            (has_pose,) = f.take("<B", what)
+            if has_pose:
+                f.skip(56, what)
+
+
+def _check_frames(f: _Records) -> None:
+    n = f.count(68, "frame")
+    for i in range(n):
+        what = f"frame {i + 1} of {n}"
+        f.skip(64, what)
+        (k,) = f.take("<I", what)
+        f.skip(16 * k, f"the data ids of {what}")
+
+
+def _check_images(f: _Records) -> None:
+    n = f.count(73, "image")
     for i in range(n):
         what = f"image {i + 1} of {n}"
-        image_id, *pose, camera_id = f.unpack("<i7di", what)
+        f.skip(64, what)
         name = f.string(f"the name of {what}")
-        (k,) = f.unpack("<Q", f"the keypoint count of image '{name}'")
-        pts = f.array(_POINT2D, k, f"the keypoints of image '{name}'")
-        images[image_id] = ColmapImage(
-            id=image_id,
-            qvec=np.array(pose[:4]),
-            tvec=np.array(pose[4:]),
-            camera_id=camera_id,
-            name=name,
-            xys=np.stack([pts["x"], pts["y"]], -1),
-            point3d_ids=pts["id"].astype(np.int64),
-        )
-    f.finish()
-    return images
+        (k,) = f.take("<Q", f"the keypoint count of image '{name}'")
+        f.skip(24 * k, f"the keypoints of image '{name}'")
 
 
-def _read_points_bin(path: Path) -> ColmapPoints:
-    f = _Bytes(path)
-    (n,) = f.unpack("<Q", "the point count")
-    f.need_records(n, struct.calcsize("<Q3d3BdQ"), "points")
-    ids, xyz = np.empty(n, np.int64), np.empty((n, 3))
-    rgb, err = np.empty((n, 3), np.uint8), np.empty(n)
-    tracks = []
+def _check_points(f: _Records) -> None:
+    n = f.count(51, "point")
     for i in range(n):
         what = f"point {i + 1} of {n}"
-        pid, x, y, z, r, g, b, e, t = f.unpack("<Q3d3BdQ", what)
-        ids[i], xyz[i], rgb[i], err[i] = pid, (x, y, z), (r, g, b), e
-        track = f.array(_TRACK, t, f"the track of {what}")
-        tracks.append(np.stack([track["image_id"], track["point2d_idx"]], -1))
+        f.skip(43, what)
+        (t,) = f.take("<Q", what)
+        f.skip(8 * t, f"the track of {what}")
+
+
+_CHECKS = {
+    "cameras": _check_cameras,
+    "rigs": _check_rigs,
+    "frames": _check_frames,
+    "images": _check_images,
+    "points3D": _check_points,
+}
+
+
+def check_binary(path: Path) -> None:
+    """Reject a binary model file (``cameras.bin``, ...) whose records do not fill it exactly."""
+    f = _Records(path)
+    _CHECKS[path.stem](f)
     f.finish()
-    return ColmapPoints(ids, xyz, rgb, err, tracks)
 
 
-def _text_lines(path: Path) -> list[tuple[int, str]]:
-    """(line number, text) of every line, comments and blank lines included."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise NeuralsurfError(f"cannot read {where(path)}: {exc}") from None
-    return list(enumerate(text.splitlines(), start=1))
+def _read(folder: Path, ext: str, real: Sequence[str]) -> pycolmap.Reconstruction:
+    """pycolmap's reading of the ``real`` files of ``folder``; the other needed files empty."""
+    reconstruction = pycolmap.Reconstruction()
+    with tempfile.TemporaryDirectory(prefix="neuralsurf-colmap-") as tmp:
+        for name in FILES:
+            staged = Path(tmp) / f"{name}{ext}"
+            if name in real:
+                staged.symlink_to((folder / f"{name}{ext}").resolve())
+            elif name in NEEDED:
+                staged.write_bytes(bytes(8) if ext == ".bin" else b"")  # a zero count
+        if ext == ".bin":
+            reconstruction.read_binary(tmp)
+        else:
+            reconstruction.read_text(tmp)
+    return reconstruction
 
 
-def _is_record(line: str) -> bool:
-    s = line.strip()
-    return bool(s) and not s.startswith("#")
+def _reason(exc: Exception, name: str) -> str:
+    """pycolmap's message for a failure in the ``name`` file, in words where it is terse."""
+    text = re.sub(r"^\[[\w.]+:\d+\]\s*", "", str(exc)).strip().removeprefix("Check failed: ")
+    if isinstance(exc, MemoryError):
+        return "a record count is garbage (corrupt file)"
+    if "VerifyParams" in text:
+        return "a camera has the wrong number of parameters for its model"
+    if text == "Camera model does not exist":
+        return "a camera has an unknown model (corrupt file or a newer COLMAP)"
+    if text.startswith("line_stream"):
+        return "a line has missing or non-numeric fields"
+    if text.startswith("point2D.point3D_id == point3D_id"):
+        return "a track names a keypoint that an image gives to another 3D point"
+    rig = re.fullmatch(r"Rig with ID (\d+) does not exist", text)
+    if rig and name == "images":
+        # Without rigs and frames files each camera gets a rig of its own id.
+        return f"an image uses camera {rig[1]}, which the cameras file does not have"
+    return text
 
 
-def _parse(kind: type, tokens: list[str], path: Path, lineno: int, what: str) -> list:
-    try:
-        return [kind(t) for t in tokens]
-    except ValueError:
-        raise NeuralsurfError(
-            f"{where(path, f'line {lineno}')}: {what} must be numbers, got {' '.join(tokens)!r}"
-        ) from None
+def _traced(folder: Path, ext: str, present: Sequence[str], exc: Exception) -> NeuralsurfError:
+    """``exc`` of reading ``present`` as an error naming the first file whose reading fails,
+    given the ones before it in :data:`FILES` order."""
+    name = present[-1]
+    for i, candidate in enumerate(present[:-1]):
+        try:
+            _read(folder, ext, present[: i + 1])
+        except _PYCOLMAP_ERRORS as first:
+            name, exc = candidate, first
+            break
+    path = folder / f"{name}{ext}"
+    return NeuralsurfError(f"{where(path)}: COLMAP cannot read it: {_reason(exc, name)}")
 
 
-def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
-    cameras = {}
-    for lineno, line in _text_lines(path):
-        if not _is_record(line):
-            continue
-        tokens = line.split()
-        if len(tokens) < 4:
-            raise NeuralsurfError(
-                f"{where(path, f'line {lineno}')}: expected 'CAMERA_ID MODEL WIDTH HEIGHT "
-                f"PARAMS...', got {line.strip()!r}"
-            )
-        cam_id, width, height = _parse(
-            int, [tokens[0], *tokens[2:4]], path, lineno, "camera id, width and height"
+def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> ColmapModel:
+    cameras = {
+        cam_id: ColmapCamera(
+            cam_id, cam.model.name, cam.width, cam.height, np.array(cam.params, np.float64)
         )
-        model = tokens[1]
-        params = np.array(_parse(float, tokens[4:], path, lineno, "camera parameters"))
-        if model in NUM_PARAMS and len(params) != NUM_PARAMS[model]:
-            raise NeuralsurfError(
-                f"{where(path, f'line {lineno}')}: camera {cam_id} ({model}) needs "
-                f"{NUM_PARAMS[model]} parameters, got {len(params)}"
-            )
-        cameras[cam_id] = ColmapCamera(cam_id, model, width, height, params)
-    return cameras
-
-
-def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
-    lines = _text_lines(path)
+        for cam_id, cam in reconstruction.cameras.items()
+    }
     images = {}
-    i = 0
-    while i < len(lines):
-        lineno, line = lines[i]
-        i += 1
-        if not _is_record(line):
-            continue
-        tokens = line.split(maxsplit=9)
-        if len(tokens) < 10:
+    for image_id, im in reconstruction.images.items():
+        if not im.has_pose:
+            continue  # an image COLMAP could not register
+        try:
+            name = im.name
+        except UnicodeDecodeError:
             raise NeuralsurfError(
-                f"{where(path, f'line {lineno}')}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ "
-                f"CAMERA_ID NAME', got {line.strip()!r}"
-            )
-        image_id, camera_id = _parse(int, [tokens[0], tokens[8]], path, lineno, "ids")
-        pose = _parse(float, tokens[1:8], path, lineno, "qvec and tvec")
-        # The keypoint line always follows its image line, even when it is empty.
-        points_line = lines[i][1] if i < len(lines) else ""
-        i += 1
-        values = points_line.split()
-        if len(values) % 3:
-            raise NeuralsurfError(
-                f"{where(path, f'line {lineno + 1}')}: keypoints of image '{tokens[9]}' must "
-                f"be 'X Y POINT3D_ID' triples, got {len(values)} numbers"
-            )
-        xy = np.array(_parse(float, values, path, lineno + 1, "keypoints")).reshape(-1, 3)
-        ids = np.array(_parse(int, values[2::3], path, lineno + 1, "point ids"), np.int64)
+                f"{where(images_file)}: the name of image {image_id} is not valid UTF-8"
+            ) from None
+        pose = im.cam_from_world()
+        x, y, z, w = pose.rotation.quat
+        points = im.points2D
         images[image_id] = ColmapImage(
             id=image_id,
-            qvec=np.array(pose[:4]),
-            tvec=np.array(pose[4:]),
-            camera_id=camera_id,
-            name=tokens[9].strip(),
-            xys=xy[:, :2],
-            point3d_ids=ids,
+            qvec=np.array([w, x, y, z]),
+            tvec=np.array(pose.translation, np.float64),
+            camera_id=im.camera_id,
+            name=name,
+            xys=np.array([p.xy for p in points], np.float64).reshape(-1, 2),
+            # COLMAP's invalid id is the largest uint64, which is -1 as an int64.
+            point3d_ids=np.array([p.point3D_id for p in points], np.uint64).astype(np.int64),
         )
-    return images
-
-
-def _read_points_txt(path: Path) -> ColmapPoints:
+    if not reconstruction.num_points3D():
+        return ColmapModel(cameras, images, ColmapPoints.empty())
     ids, xyz, rgb, err, tracks = [], [], [], [], []
-    for lineno, line in _text_lines(path):
-        if not _is_record(line):
-            continue
-        tokens = line.split()
-        if len(tokens) < 8 or (len(tokens) - 8) % 2:
-            raise NeuralsurfError(
-                f"{where(path, f'line {lineno}')}: expected 'POINT3D_ID X Y Z R G B ERROR "
-                f"(IMAGE_ID POINT2D_IDX)...', got {len(tokens)} fields"
-            )
-        ids.append(_parse(int, tokens[:1], path, lineno, "point id")[0])
-        xyz.append(_parse(float, tokens[1:4], path, lineno, "coordinates"))
-        rgb.append(_parse(int, tokens[4:7], path, lineno, "colour"))
-        err.append(_parse(float, tokens[7:8], path, lineno, "error")[0])
-        track = _parse(int, tokens[8:], path, lineno, "track")
+    for point_id, point in reconstruction.points3D.items():
+        ids.append(point_id)
+        xyz.append(point.xyz)
+        rgb.append(point.color)
+        err.append(point.error)
+        track = [(e.image_id, e.point2D_idx) for e in point.track.elements]
         tracks.append(np.array(track, np.int32).reshape(-1, 2))
-    if not ids:
-        return ColmapPoints.empty()
-    return ColmapPoints(
+    points = ColmapPoints(
         np.array(ids, np.int64),
         np.array(xyz, np.float64),
-        np.array(rgb).clip(0, 255).astype(np.uint8),
+        np.array(rgb, np.uint8),
         np.array(err, np.float64),
         tracks,
     )
+    return ColmapModel(cameras, images, points)
 
 
 def read_model(folder: Path) -> ColmapModel:
@@ -441,15 +424,21 @@ def read_model(folder: Path) -> ColmapModel:
             f"{where(folder)}: no COLMAP model (cameras.bin + images.bin or cameras.txt + "
             "images.txt)"
         )
-    binary = ext == ".bin"
-    cameras = (_read_cameras_bin if binary else _read_cameras_txt)(folder / f"cameras{ext}")
-    images = (_read_images_bin if binary else _read_images_txt)(folder / f"images{ext}")
-    points_file = folder / f"points3D{ext}"
-    if points_file.is_file():
-        points = (_read_points_bin if binary else _read_points_txt)(points_file)
-    else:
-        points = ColmapPoints.empty()
-    return ColmapModel(cameras, images, points)
+    present = [name for name in FILES if (folder / f"{name}{ext}").is_file()]
+    for name in present:
+        path = folder / f"{name}{ext}"
+        if ext == ".bin":
+            check_binary(path)
+        else:
+            try:
+                path.open("rb").close()
+            except OSError as exc:
+                raise NeuralsurfError(f"cannot read {where(path)}: {exc}") from None
+    try:
+        reconstruction = _read(folder, ext, present)
+    except _PYCOLMAP_ERRORS as exc:
+        raise _traced(folder, ext, present, exc) from None
+    return _model_of(reconstruction, folder / f"images{ext}")
 
 
 # --- converting -------------------------------------------------------------------------------
@@ -570,74 +559,3 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
         frame_labels=labels,
         notes=notes,
     )
-
-
-# --- writing ----------------------------------------------------------------------------------
-
-
-def _floats(values: np.ndarray) -> str:
-    return " ".join(repr(float(v)) for v in values)
-
-
-def write_text_model(folder: Path, model: ColmapModel) -> None:
-    """Write ``cameras.txt``, ``images.txt`` and ``points3D.txt`` (exact float round trip)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    lines = ["# Camera list with one line of data per camera:"]
-    lines.append("#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]")
-    for c in model.cameras.values():
-        lines.append(f"{c.id} {c.model} {c.width} {c.height} {_floats(c.params)}")
-    (folder / "cameras.txt").write_text("\n".join(lines) + "\n")
-
-    lines = ["# Image list with two lines of data per image:"]
-    lines.append("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME")
-    lines.append("#   POINTS2D[] as (X, Y, POINT3D_ID)")
-    for im in model.images.values():
-        lines.append(f"{im.id} {_floats(im.qvec)} {_floats(im.tvec)} {im.camera_id} {im.name}")
-        lines.append(
-            " ".join(
-                f"{float(x)!r} {float(y)!r} {int(p)}"
-                for (x, y), p in zip(im.xys, im.point3d_ids, strict=True)
-            )
-        )
-    (folder / "images.txt").write_text("\n".join(lines) + "\n")
-
-    pts = model.points
-    lines = ["# 3D point list with one line of data per point:"]
-    lines.append("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)")
-    for i in range(len(pts.ids)):
-        fields = [str(int(pts.ids[i])), _floats(pts.xyz[i])]
-        fields += [str(int(v)) for v in pts.rgb[i]] + [repr(float(pts.error[i]))]
-        fields += [str(int(v)) for v in pts.tracks[i].reshape(-1)]
-        lines.append(" ".join(fields))
-    (folder / "points3D.txt").write_text("\n".join(lines) + "\n")
-
-
-def write_binary_model(folder: Path, model: ColmapModel) -> None:
-    """Write ``cameras.bin``, ``images.bin`` and ``points3D.bin``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    out = [struct.pack("<Q", len(model.cameras))]
-    for c in model.cameras.values():
-        if c.model not in MODEL_IDS or len(c.params) != NUM_PARAMS[c.model]:
-            raise NeuralsurfError(
-                f"camera {c.id}: {c.model} with {len(c.params)} parameters cannot be written"
-            )
-        out.append(struct.pack("<iiQQ", c.id, MODEL_IDS[c.model], c.width, c.height))
-        out.append(np.asarray(c.params, "<f8").tobytes())
-    (folder / "cameras.bin").write_bytes(b"".join(out))
-
-    out = [struct.pack("<Q", len(model.images))]
-    for im in model.images.values():
-        out.append(struct.pack("<i7di", im.id, *im.qvec, *im.tvec, im.camera_id))
-        out.append(im.name.encode("utf-8") + b"\0")
-        pts = np.empty(len(im.point3d_ids), _POINT2D)
-        pts["x"], pts["y"], pts["id"] = im.xys[:, 0], im.xys[:, 1], im.point3d_ids
-        out.append(struct.pack("<Q", len(pts)) + pts.tobytes())
-    (folder / "images.bin").write_bytes(b"".join(out))
-
-    p = model.points
-    out = [struct.pack("<Q", len(p.ids))]
-    for i in range(len(p.ids)):
-        track = np.asarray(p.tracks[i], "<i4").reshape(-1, 2)
-        out.append(struct.pack("<Q3d3BdQ", p.ids[i], *p.xyz[i], *p.rgb[i], p.error[i], len(track)))
-        out.append(track.tobytes())
-    (folder / "points3D.bin").write_bytes(b"".join(out))
