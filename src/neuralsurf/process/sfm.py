@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import pycolmap
+
 from neuralsurf.errors import NeuralsurfError
 
 Matcher = Literal["exhaustive", "sequential", "auto"]
@@ -31,20 +33,10 @@ RELAXED_INIT_INLIERS = 50
 RELAXED_POSE_INLIERS = 15
 
 
-def _pycolmap():
-    try:
-        import pycolmap
-    except ImportError:
-        raise NeuralsurfError(
-            "structure from motion needs pycolmap: pip install 'pycolmap>=4.0'"
-        ) from None
-    return pycolmap
-
-
 @contextlib.contextmanager
 def colmap_log(verbose: bool) -> Iterator[None]:
     """Show COLMAP's own log only when ``verbose`` (errors are always shown)."""
-    logging = _pycolmap().logging
+    logging = pycolmap.logging
     previous = logging.minloglevel
     logging.minloglevel = 0 if verbose else 2
     try:
@@ -80,7 +72,6 @@ def extract_features(
     Images go in chunks so ``on_image(count)`` can report progress; the first chunk creates
     the camera and the others reuse it.
     """
-    pycolmap = _pycolmap()
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = threads()
     reader = pycolmap.ImageReaderOptions()
@@ -104,7 +95,6 @@ def extract_features(
 
 def match_features(database: Path, matcher: Literal["exhaustive", "sequential"]) -> None:
     """Match features between image pairs and keep the geometrically verified matches."""
-    pycolmap = _pycolmap()
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = threads()
     match matcher:
@@ -142,7 +132,6 @@ def map_images(
     ``on_image()`` is called each time the mapper tries to register one more image.
     ``relaxed`` lowers the inlier thresholds (see :data:`RELAXED_POSE_INLIERS`).
     """
-    pycolmap = _pycolmap()
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads()
     options.random_seed = seed
@@ -165,5 +154,4 @@ def undistort(model_dir: Path, image_dir: Path, out: Path) -> None:
 
     COLMAP crops the undistorted images so no pixel lies outside the original image.
     """
-    pycolmap = _pycolmap()
     pycolmap.undistort_images(out, model_dir, image_dir, output_type="COLMAP")
