@@ -64,7 +64,7 @@ def test_two_processes_match_one_and_resume_on_one(tmp_path):
 
     # (c) The 2-process checkpoint resumes in one process, and continuing to 2k steps gives
     # what one process gets in 2k steps.
-    resumed = Trainer(ddp_config(STEPS), DataSpec(""), run2, resume=True)
+    resumed = Trainer.resume(run2)
     assert resumed.step == STEPS
     resumed.cfg.schedule.iterations = 2 * STEPS
     resumed.fit(progress=False)

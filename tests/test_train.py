@@ -169,7 +169,7 @@ def test_resume_reproduces_the_next_step_exactly(tmp_path):
     a.fit(progress=False)
     b_cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, iterations=n))
     Trainer(b_cfg, DataSpec(SCENE), tmp_path / "b").fit(progress=False)
-    b = Trainer(preset("neuralangelo-fast"), DataSpec("ignored"), tmp_path / "b", resume=True)
+    b = Trainer.resume(tmp_path / "b")
     assert b.step == n and b.cfg.model.sdf.grid.levels == 4  # config and data from the checkpoint
     assert b.data.path == SCENE
     b.cfg.schedule.iterations = n + 1
@@ -211,7 +211,7 @@ def test_a_resumed_run_uses_the_fused_adamw_whatever_its_checkpoint_says(tmp_pat
     for group in state["optimizer"]["param_groups"]:  # as saved before the fused AdamW
         group["fused"], group["foreach"] = None, None
     torch.save(state, run / "checkpoint.pt")
-    resumed = Trainer(tiny_config(3), DataSpec(SCENE), run, resume=True)
+    resumed = Trainer.resume(run)
     assert all(g["fused"] is True for g in resumed.optimizer.param_groups)
     resumed.cfg.schedule.iterations = 3  # the config is the checkpoint's
     resumed.fit(progress=False)
@@ -232,7 +232,7 @@ def test_existing_run_needs_resume(tmp_path):
     with pytest.raises(NeuralsurfError, match="already holds a run"):
         Trainer(tiny_config(1), DataSpec(SCENE), run)
     with pytest.raises(NeuralsurfError, match="no checkpoint"):
-        Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "empty", resume=True)
+        Trainer.resume(tmp_path / "empty")
 
 
 def test_cli_fit_end_to_end(tmp_path, capsys):

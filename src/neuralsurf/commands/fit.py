@@ -12,6 +12,7 @@ from pathlib import Path
 from neuralsurf import distributed
 from neuralsurf.atomic import check_writable
 from neuralsurf.commands.options import add_scene_options, check_mesh_options
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import Mesh, save_mesh, texture
@@ -20,7 +21,7 @@ from neuralsurf.report import write_report
 from neuralsurf.run import NoSurfaceError, Run, open_run
 from neuralsurf.train.config import apply_overrides, check_length, describe_settings
 from neuralsurf.train.presets import PRESETS, preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.train.trainer import Trainer
 from neuralsurf.viewer.options import (
     add_viewer_options,
     check_viewer_options,
@@ -202,7 +203,7 @@ def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: b
 
 def _train(args: argparse.Namespace, run_dir: Path) -> int:
     if args.resume:
-        trainer = Trainer(preset(args.preset), DataSpec(""), run_dir, resume=True)
+        trainer = Trainer.resume(run_dir)
         if args.data and DataSpec(args.data).path != trainer.data.path:
             raise NeuralsurfError(
                 f"--resume continues run {where(run_dir)} on its own capture "

@@ -67,3 +67,12 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise NeuralsurfError(f"{where(path)} is not a neuralsurf checkpoint")
     return state
+
+
+def trained_steps(path: Path) -> int:
+    """Steps a run folder's checkpoint has trained (0 for a run refused or killed before its
+    first step, which a new ``fit`` may replace)."""
+    try:
+        return int(load_checkpoint(path).get("step", 1))
+    except NeuralsurfError:
+        return 1  # unreadable: never replace what we cannot read

@@ -1,21 +1,15 @@
 """The training loop: rays from all images, schedules applied in one spot, logs, checkpoints.
 
-A run folder holds ``config.json`` (every setting), ``checkpoint.pt`` (atomic: at the start,
-every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end), ``log.jsonl`` (one JSON
-object per logged step, easy to plot), TensorBoard event files in ``tb/``, validation renders
-in ``val/``, and ``mesh.ply`` when training ends.
-
-A step whose loss or gradient is not finite is skipped (the parameters are not touched) and
-logged; after ``fault_patience`` such steps in a row, training rolls back to the last
-checkpoint with a lower learning rate. Under torchrun every process renders its share of the
-step's rays and rank 0 alone writes files (:mod:`neuralsurf.distributed`).
+The checkpoint (``checkpoint.pt``, :mod:`neuralsurf.train.checkpoint`) is written atomically
+at the start, every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end; the rest of
+the run folder by :mod:`neuralsurf.train.run_folder`. A step whose loss or gradient is not
+finite is skipped, and repeated ones roll back (:mod:`neuralsurf.train.faults`). Under
+torchrun every process renders its share of the step's rays and rank 0 alone writes files
+(:mod:`neuralsurf.distributed`).
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
 import random
 import signal
 import sys
@@ -28,33 +22,36 @@ import torch
 from tqdm import tqdm
 
 from neuralsurf import distributed
-from neuralsurf.atomic import atomic_write_bytes, problem
 from neuralsurf.data.scene import Scene
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
-from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, render_rays
 from neuralsurf.train import losses
 from neuralsurf.train.checkpoint import (
     CHECKPOINT,
-    atomic_write_text,
     load_checkpoint,
     restore_rng,
     rng_state,
     save_checkpoint,
+    trained_steps,
 )
 from neuralsurf.train.config import TrainConfig, check, from_dict, save_json, to_dict
+from neuralsurf.train.faults import FaultPolicy
 from neuralsurf.train.field_state import (
     build_model,
     field_state,
     resolutions_of,
     use_background,
 )
+from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
+from neuralsurf.train.preflight import check_fits, check_memory
+from neuralsurf.train.run_folder import RunFolder, log_row
 from neuralsurf.train.schedules import growth_of, step_values
 from neuralsurf.train.threads import ThreadShare, available_cores
+from neuralsurf.train.validation import validation_view
 from neuralsurf.train.watch import SurfaceWatch
 
 
@@ -71,17 +68,24 @@ class RayRenderer(torch.nn.Module):
 
 
 class Trainer:
-    """Owns the scene, the model, the optimiser and the run folder."""
+    """Owns the scene, the model, the optimiser and the run folder.
 
-    def __init__(self, cfg: TrainConfig, data: DataSpec, run_dir: Path, resume: bool = False):
+    ``Trainer(cfg, data, run_dir)`` starts a run; :meth:`Trainer.resume` continues one.
+    """
+
+    @classmethod
+    def resume(cls, run_dir: Path) -> Trainer:
+        """The run in ``run_dir`` where its checkpoint left it: its own settings and
+        capture, the optimiser, the schedules, the random state."""
+        state = load_checkpoint(run_dir / CHECKPOINT)
+        cfg = check(from_dict(TrainConfig, state["config"]))
+        return cls(cfg, DataSpec(**state["data"]), run_dir, _state=state)
+
+    def __init__(self, cfg: TrainConfig, data: DataSpec, run_dir: Path, *, _state=None):
         self.run_dir = run_dir
         ckpt_path = run_dir / CHECKPOINT
-        state = None
-        if resume:
-            state = load_checkpoint(ckpt_path)
-            cfg = check(from_dict(TrainConfig, state["config"]))
-            data = DataSpec(**state["data"])
-        elif ckpt_path.exists() and _trained_steps(ckpt_path) > 0:
+        state = _state
+        if state is None and ckpt_path.exists() and trained_steps(ckpt_path) > 0:
             raise NeuralsurfError(
                 f"{where(run_dir)} already holds a run: pass --resume to continue it, "
                 "or choose another --output"
@@ -128,15 +132,8 @@ class Trainer:
         self.background = use_background(cfg, self.scene)
         check_memory(cfg, self.device)
         self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
-        self._adam_impl = self._adam_kwargs()  # probed once: resume and roll-back reuse it
-        self.optimizer = torch.optim.AdamW(
-            self.model.parameters(),
-            lr=cfg.schedule.lr,
-            weight_decay=cfg.schedule.weight_decay,
-            betas=(0.9, 0.99),
-            eps=1e-15,
-            **self._adam_impl,
-        )
+        self._adam_impl = adamw_implementation(self.device)  # resume and roll-back reuse it
+        self.optimizer = make_adamw(self.model.parameters(), cfg.schedule, self._adam_impl)
         self.images = self.scene.images.to(self.device)
         self.masks = None if self.scene.masks is None else self.scene.masks.to(self.device)
         self.bg_color = (
@@ -154,8 +151,8 @@ class Trainer:
             )
         self.step = 0
         self.elapsed = 0.0
-        self.lr_scale = 1.0  # lowered by fault roll-backs
-        self.rollbacks = 0
+        self.faults = FaultPolicy(cfg.fault_patience, cfg.fault_lr_factor, cfg.fault_max_rollbacks)
+        self.folder = RunFolder(run_dir, self.group.main)
         if state is not None:
             self._restore(state)
         self.renderer: torch.nn.Module = RayRenderer(self.model)
@@ -166,14 +163,14 @@ class Trainer:
             )
         self._stop_signal: int | None = None
 
-    def _adam_kwargs(self) -> dict:
-        # The fused implementation is several times faster on large hash tables (one pass
-        # over the parameters instead of one per operation).
-        try:
-            torch.optim.AdamW([torch.zeros(1, device=self.device, requires_grad=True)], fused=True)
-            return {"fused": True}
-        except (RuntimeError, TypeError):
-            return {"foreach": True}
+    @property
+    def lr_scale(self) -> float:
+        """Learning-rate factor of the fault roll-backs so far."""
+        return self.faults.lr_scale
+
+    @property
+    def rollbacks(self) -> int:
+        return self.faults.rollbacks
 
     # -- state -----------------------------------------------------------------------------
     @staticmethod
@@ -189,8 +186,7 @@ class Trainer:
             "step": self.step,
             "schedule_step": self.schedule_step(),
             "elapsed": self.elapsed,
-            "lr_scale": self.lr_scale,
-            "rollbacks": self.rollbacks,
+            **self.faults.state(),
             "world": self.group.world,
             "config": to_dict(self.cfg),
             "data": to_dict(self.data),
@@ -214,11 +210,7 @@ class Trainer:
             raise NeuralsurfError(
                 f"checkpoint {where(self.run_dir / CHECKPOINT)} does not match its config: {exc}"
             ) from None
-        # The AdamW implementation is this machine's choice, not the checkpoint's (one saved
-        # before the fused one was used, or on another device, would bring its own).
-        for group in self.optimizer.param_groups:
-            group["fused"] = self._adam_impl.get("fused")
-            group["foreach"] = self._adam_impl.get("foreach")
+        use_implementation(self.optimizer, self._adam_impl)
         self.step = int(state["step"])
         if self.occupancy is not None and state.get("occupancy") is not None:
             self.occupancy.occupied = state["occupancy"].to(self.device)
@@ -227,27 +219,19 @@ class Trainer:
         """Everything of a checkpoint, for an exact resume."""
         self._load_weights(state)
         self.elapsed = float(state["elapsed"])
-        self.lr_scale = float(state.get("lr_scale", 1.0))
-        self.rollbacks = int(state.get("rollbacks", 0))
+        self.faults.restore(state)
         restore_rng(state["rng"], self.generator)
 
     def save(self) -> None:
         if self.group.main:
             save_checkpoint(self.run_dir / CHECKPOINT, self.state_dict())
 
-    def roll_back(self) -> None:
-        """Return to the last checkpoint with a lower learning rate; the batch generator goes
-        on, so the steps are redone on fresh rays."""
-        if self.rollbacks >= self.cfg.fault_max_rollbacks:
-            raise NeuralsurfError(
-                f"training keeps producing non-finite values (step {self.step}, after "
-                f"{self.rollbacks} roll-backs to the last checkpoint with a lower learning "
-                "rate): the data or the settings are broken"
-            )
+    def roll_back(self) -> int:
+        """Return to the last checkpoint (for :class:`FaultPolicy`), and to its step; the
+        batch generator goes on, so the steps are redone on fresh rays."""
         self.group.barrier()  # rank 0 has finished any checkpoint it was writing
         self._load_weights(load_checkpoint(self.run_dir / CHECKPOINT))
-        self.lr_scale *= self.cfg.fault_lr_factor
-        self.rollbacks += 1
+        return self.step
 
     # -- one step --------------------------------------------------------------------------
     def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -333,7 +317,7 @@ class Trainer:
         else:
             self.optimizer.step()
         # Tensors stay on the device: converting them (a host sync each) waits for the steps
-        # that are logged (:func:`scalars`).
+        # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
             "loss": loss.detach(),
             "rgb_l1": l_rgb.detach(),
@@ -377,67 +361,55 @@ class Trainer:
         values = step_values(self.cfg.schedule, self.schedule_step(), self.resolutions, self.growth)
         return field_state(self.model, self.cfg, values)
 
-    def validate(self, writer) -> dict[str, float]:
-        scene = self.val_scene or self.scene
-        ds = max(1, self.cfg.val_downscale)
-        K = scene.K[0].clone()
-        K[:2] /= ds
-        w, h = scene.width // ds, scene.height // ds
-        self.model.eval()
-        r = render_view(
+    def validate(self) -> dict[str, float]:
+        """Render the validation view, write it into the run folder; its PSNR."""
+        row, psnr = validation_view(
             self.model,
-            K,
-            scene.c2w[0],
-            w,
-            h,
+            self.val_scene or self.scene,
             self.current_state(),
             self.cfg.sampling,
             self.bg_color,
-            None if scene.distortion is None else scene.distortion[0],
-            chunk=self.cfg.render_chunk,
-            occupancy=self.occupancy,
+            self.occupancy,
+            max(1, self.cfg.val_downscale),
+            self.cfg.render_chunk,
         )
-        self.model.train()
-        gt = scene.image(0)
-        gt = torch.nn.functional.avg_pool2d(gt.permute(2, 0, 1)[None], ds)[0].permute(1, 2, 0)
-        gt = gt[:h, :w]
-        mse = ((r.rgb - gt) ** 2).mean().item()
-        psnr = -10.0 * math.log10(max(mse, 1e-10))
-        normal = normal_to_image(r.normal, scene.c2w[0])
-        depth = depth_to_image(r.depth, r.opacity)
-        row = torch.cat([gt, r.rgb, normal, depth], 1)
-        out_dir = self.run_dir / "val"
-        out_dir.mkdir(exist_ok=True)
-        from PIL import Image
-
-        pixels = Image.fromarray((row.numpy() * 255).round().astype(np.uint8))
-        atomic_write_bytes(out_dir / f"{self.step:07d}.png", lambda f: pixels.save(f, "PNG"))
-        if writer is not None:
-            writer.add_image("val/gt_rgb_normal_depth", row.permute(2, 0, 1), self.step)
-            writer.add_scalar("val/psnr", psnr, self.step)
+        self.folder.validation(self.step, row, psnr)
         return {"val_psnr": psnr}
 
     # -- the loop --------------------------------------------------------------------------
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
 
-    def _clean_leftovers(self) -> None:
-        """After a crash: drop temporary files of interrupted atomic writes, and log lines
-        beyond the checkpoint being resumed (or torn by the crash)."""
-        for tmp in [*self.run_dir.glob(".*.tmp*"), *self.run_dir.glob("snapshots/.*.tmp*")]:
-            tmp.unlink(missing_ok=True)
-        log = self.run_dir / "log.jsonl"
-        if not log.exists():
-            return
-        kept = []
-        for line in log.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(row, dict) and row.get("step", 0) <= self.step:
-                kept.append(line)
-        atomic_write_text(log, "".join(f"{line}\n" for line in kept))
+    def _stop_reason(self, budget: float | None, by_time: bool) -> str | None:
+        """Why training stops before this step, if it does: every process stops at the
+        same step, whichever saw the reason."""
+        signalled = self._stop_signal is not None
+        over = budget is not None and self.elapsed >= budget
+        stop = self.group.sum([float(signalled), float(over)], self.device)
+        if stop[0] > 0:
+            name = signal.Signals(self._stop_signal).name if signalled else "a signal"
+            self._stop_signal = self._stop_signal or signal.SIGTERM
+            return f"stopped by {name}"
+        if stop[1] > 0:
+            reason = f"time budget of {budget / 60.0:g} min reached"
+            if by_time:
+                reason += f" with the whole schedule done ({self.step} steps)"
+            return reason
+        return None
+
+    def _periodic_writes(self) -> None:
+        """Checkpoint and validation (their time counts as training), and the snapshots due."""
+        cfg, main = self.cfg, self.group.main
+        t0 = time.perf_counter()
+        if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+            self.save()
+        if main and cfg.val_every and self.step % cfg.val_every == 0:
+            self.folder.log({"step": self.step, **self.validate()})
+        self.elapsed += time.perf_counter() - t0
+        for m in cfg.snapshot_minutes:
+            path = self.folder.snapshot(m)
+            if main and self.elapsed >= m * 60 and not path.exists():
+                save_checkpoint(path, self.state_dict())
 
     def fit(
         self,
@@ -453,19 +425,12 @@ class Trainer:
         them does not count towards the budget.
         """
         cfg, main = self.cfg, self.group.main
-        writer = log_file = None
-        if main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            self._clean_leftovers()
-            atomic_write_text(self.run_dir / "config.json", save_json(cfg))
-            data = {**to_dict(self.data), "fingerprint": self.fingerprint}
-            atomic_write_text(self.run_dir / "data.json", json.dumps(data, indent=2))
-            if not (self.run_dir / CHECKPOINT).exists():
-                self.save()  # something to roll back to, and to resume from after a crash
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
-            log_file = open(self.run_dir / "log.jsonl", "a")  # noqa: SIM115 - closed in finally
+        folder = self.folder
+        folder.open(
+            save_json(cfg), {**to_dict(self.data), "fingerprint": self.fingerprint}, self.step
+        )
+        if main and not (self.run_dir / CHECKPOINT).exists():
+            self.save()  # something to roll back to, and to resume from after a crash
         if self.group.active and main:
             tqdm.write(
                 f"training on {self.group.world} processes ({self.device.type}): "
@@ -487,83 +452,37 @@ class Trainer:
             desc=f"fit (schedule over {cfg.budget_minutes:g} min)" if by_time else "fit",
         )
 
-        def log(row: dict) -> None:
-            if log_file is None:
-                return
-            try:
-                log_file.write(json.dumps(row) + "\n")
-                log_file.flush()
-            except OSError as exc:
-                path = where(self.run_dir / "log.jsonl")
-                raise NeuralsurfError(f"cannot write {path}: {problem(exc)}") from None
-
         watch = SurfaceWatch(still_after=max(500, cfg.schedule.iterations // 5))
         reason = "completed"
         finished = False
         last = {}
-        faults = 0
         window_t, window_steps = time.perf_counter(), 0
         try:
             while by_time or self.step < cfg.schedule.iterations:
-                signalled = self._stop_signal is not None
-                over = budget is not None and self.elapsed >= budget
-                # Every process stops at the same step, whichever saw the reason.
-                stop = self.group.sum([float(signalled), float(over)], self.device)
-                if stop[0] > 0:
-                    name = signal.Signals(self._stop_signal).name if signalled else "a signal"
-                    reason = f"stopped by {name}"
-                    self._stop_signal = self._stop_signal or signal.SIGTERM
-                    break
-                if stop[1] > 0:
-                    budget_min = budget / 60.0
-                    reason = f"time budget of {budget_min:g} min reached"
-                    if by_time:
-                        reason += f" with the whole schedule done ({self.step} steps)"
+                stop = self._stop_reason(budget, by_time)
+                if stop is not None:
+                    reason = stop
                     break
                 t0 = time.perf_counter()
                 metrics = self.train_step()
                 self.step += 1
                 self.elapsed += time.perf_counter() - t0
                 window_steps += 1
-                if metrics.pop("fault"):
-                    faults += 1
-                    log({"step": self.step, "fault": "non-finite loss or gradient", "run": faults})
-                    if main:
-                        tqdm.write(
-                            f"warning: step {self.step}: non-finite loss or gradient, step "
-                            f"skipped ({faults} in a row)",
-                            file=sys.stderr,
-                        )
-                    if faults >= cfg.fault_patience:
-                        bad_step = self.step
-                        self.roll_back()
-                        faults = 0
-                        log(
-                            {
-                                "step": self.step,
-                                "rollback_from": bad_step,
-                                "lr_scale": self.lr_scale,
-                            }
-                        )
-                        if main:
-                            tqdm.write(
-                                f"warning: rolled back from step {bad_step} to the checkpoint "
-                                f"of step {self.step}; learning rate x{self.lr_scale:g}",
-                                file=sys.stderr,
-                            )
+                stepped = self.step
+                if self.faults.after_step(
+                    self.step, bool(metrics.pop("fault")), self.roll_back, folder.log, main
+                ):
+                    if self.step < stepped:  # rolled back to the last checkpoint
                         bar.reset(total=cfg.schedule.iterations)
-                        bar.update(self.schedule_step())
-                        continue
                     bar.update(self.schedule_step() - bar.n)
                     continue
-                faults = 0
                 if main:
                     warning = watch.check(self.step, self._sdf_now(), self.device)
                     if warning:
-                        log({"step": self.step, "warning": warning})
+                        folder.log({"step": self.step, "warning": warning})
                         tqdm.write(f"warning: {warning}", file=sys.stderr)
                 if self.step % cfg.log_every == 0 or self.step == 1:
-                    metrics = scalars(metrics)
+                    metrics = log_row(metrics)
                     now = time.perf_counter()
                     metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
                     metrics["rays_per_s"] = metrics["it_per_s"] * cfg.rays_per_step
@@ -572,11 +491,8 @@ class Trainer:
                     metrics["schedule_step"] = self.schedule_step()
                     metrics["lr_factor"] = metrics["lr"] / cfg.schedule.lr
                     metrics["elapsed_s"] = self.elapsed
-                    log(metrics)
-                    if writer is not None:
-                        for k, v in metrics.items():
-                            if k != "step":
-                                writer.add_scalar(f"train/{k}", v, self.step)
+                    folder.log(metrics)
+                    folder.curves(metrics, self.step)
                     bar.set_postfix(
                         loss=f"{metrics['loss']:.4f}",
                         psnr=f"{metrics['psnr']:.2f}",
@@ -586,16 +502,7 @@ class Trainer:
                 if main:
                     for hook in between_steps:
                         hook(self, metrics if "step" in metrics else {})
-                t_extra = time.perf_counter()  # checkpoints and validation count as training
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                    self.save()
-                if main and cfg.val_every and self.step % cfg.val_every == 0:
-                    log({"step": self.step, **self.validate(writer)})
-                self.elapsed += time.perf_counter() - t_extra
-                for m in cfg.snapshot_minutes:
-                    path = self.run_dir / "snapshots" / f"min{m:g}.pt"
-                    if main and self.elapsed >= m * 60 and not path.exists():
-                        save_checkpoint(path, self.state_dict())
+                self._periodic_writes()
                 bar.update(self.schedule_step() - bar.n)
             finished = True
         finally:
@@ -604,11 +511,7 @@ class Trainer:
                 signal.signal(s, h)
             if finished:  # never overwrite a good checkpoint with a failed step's state
                 self.save()
-            if log_file is not None:
-                log_file.close()
-            if writer is not None:
-                writer.flush()
-                writer.close()
+            folder.close()
         return {
             "reason": reason,
             "step": self.step,
@@ -616,51 +519,3 @@ class Trainer:
             "last": last,
             "interrupted": self._stop_signal is not None,
         }
-
-
-def scalars(metrics: dict) -> dict[str, float]:
-    """A step's metrics as numbers for the log, with the batch PSNR from its MSE."""
-    out = {k: float(v) for k, v in metrics.items() if k != "mse"}
-    mse = float(metrics["mse"])
-    out["psnr"] = -10.0 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan")
-    return out
-
-
-def check_fits(cfg: TrainConfig, scene: Scene) -> None:
-    """Settings that depend on the capture, checked before anything is written."""
-    w, h = scene.width // cfg.val_downscale, scene.height // cfg.val_downscale
-    if cfg.val_every > 0 and (w < 1 or h < 1):
-        raise NeuralsurfError(
-            f"setting 'val_downscale'={cfg.val_downscale} leaves nothing of the "
-            f"{scene.width}x{scene.height} validation view (at most "
-            f"{min(scene.width, scene.height)})"
-        )
-
-
-def check_memory(cfg: TrainConfig, device: torch.device) -> None:
-    """Refuse a hash table that cannot fit before allocating it: parameters, gradient and
-    AdamW's two moments, four float32 copies (an upper bound: dense levels use less)."""
-    grid = cfg.model.sdf.grid
-    if cfg.model.sdf.encoding != "hashgrid":
-        return
-    need = 4 * 4 * grid.levels * grid.features * 2**grid.log2_table
-    if device.type == "cuda":
-        have = torch.cuda.get_device_properties(device).total_memory
-    else:
-        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if need > 0.8 * have:
-        raise NeuralsurfError(
-            f"settings 'model.sdf.grid' (levels {grid.levels} x features {grid.features} x "
-            f"2^{grid.log2_table} entries) need {need / 2**30:.1f} GiB for the hash table and its "
-            f"optimiser state, more than this {device.type} device's {have / 2**30:.1f} GiB: "
-            "lower log2_table"
-        )
-
-
-def _trained_steps(path: Path) -> int:
-    """Steps a run folder's checkpoint has trained (0 for a run refused or killed before its
-    first step, which a new ``fit`` may replace)."""
-    try:
-        return int(load_checkpoint(path).get("step", 1))
-    except NeuralsurfError:
-        return 1  # unreadable: never replace what we cannot read

@@ -1,0 +1,113 @@
+"""What a training writes into its run folder, besides the checkpoint.
+
+``config.json`` (every setting) and ``data.json`` (the capture and its fingerprint) at the
+start, ``log.jsonl`` (one JSON object per logged step or event, easy to plot), TensorBoard
+event files in ``tb/``, validation renders in ``val/``. Under torchrun only the main process
+writes: the others get a folder whose writes do nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralsurf.atomic import atomic_write_bytes, atomic_write_text, problem
+from neuralsurf.errors import NeuralsurfError, where
+
+LOG = "log.jsonl"
+
+
+def log_row(metrics: dict) -> dict[str, float]:
+    """A step's metrics as numbers for the log, with the batch PSNR from its MSE."""
+    out = {k: float(v) for k, v in metrics.items() if k != "mse"}
+    mse = float(metrics["mse"])
+    out["psnr"] = -10.0 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan")
+    return out
+
+
+class RunFolder:
+    def __init__(self, path: Path, main: bool = True):
+        self.path, self.main = path, main
+        self._log = None
+        self._tb = None
+
+    def open(self, config_json: str, data: dict, step: int) -> None:
+        """Create the folder (or continue one at checkpoint step ``step``: the leftovers of
+        a crash after it are dropped) and write the settings."""
+        if not self.main:
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._clean_leftovers(step)
+        atomic_write_text(self.path / "config.json", config_json)
+        atomic_write_text(self.path / "data.json", json.dumps(data, indent=2))
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._tb = SummaryWriter(str(self.path / "tb"), purge_step=step or None)
+        self._log = open(self.path / LOG, "a")  # noqa: SIM115 - closed in close()
+
+    def _clean_leftovers(self, step: int) -> None:
+        """Temporary files of interrupted atomic writes, and log lines beyond the checkpoint
+        being resumed (or torn by the crash)."""
+        for tmp in [*self.path.glob(".*.tmp*"), *self.path.glob("snapshots/.*.tmp*")]:
+            tmp.unlink(missing_ok=True)
+        log = self.path / LOG
+        if not log.exists():
+            return
+        kept = []
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and row.get("step", 0) <= step:
+                kept.append(line)
+        atomic_write_text(log, "".join(f"{line}\n" for line in kept))
+
+    def log(self, row: dict) -> None:
+        """One row of ``log.jsonl``, flushed."""
+        if self._log is None:
+            return
+        try:
+            self._log.write(json.dumps(row) + "\n")
+            self._log.flush()
+        except OSError as exc:
+            raise NeuralsurfError(
+                f"cannot write {where(self.path / LOG)}: {problem(exc)}"
+            ) from None
+
+    def curves(self, metrics: dict[str, float], step: int) -> None:
+        """A logged step's numbers, as TensorBoard scalars ``train/NAME``."""
+        if self._tb is not None:
+            for k, v in metrics.items():
+                if k != "step":
+                    self._tb.add_scalar(f"train/{k}", v, step)
+
+    def validation(self, step: int, row: torch.Tensor, psnr: float) -> None:
+        """The validation image (H, W, 3) in [0, 1] as ``val/STEP.png`` and in TensorBoard."""
+        if not self.main:
+            return
+        from PIL import Image
+
+        out_dir = self.path / "val"
+        out_dir.mkdir(exist_ok=True)
+        pixels = Image.fromarray((row.numpy() * 255).round().astype(np.uint8))
+        atomic_write_bytes(out_dir / f"{step:07d}.png", lambda f: pixels.save(f, "PNG"))
+        if self._tb is not None:
+            self._tb.add_image("val/gt_rgb_normal_depth", row.permute(2, 0, 1), step)
+            self._tb.add_scalar("val/psnr", psnr, step)
+
+    def snapshot(self, minutes: float) -> Path:
+        return self.path / "snapshots" / f"min{minutes:g}.pt"
+
+    def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        if self._tb is not None:
+            self._tb.flush()
+            self._tb.close()
+            self._tb = None
