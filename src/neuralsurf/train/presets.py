@@ -1,9 +1,11 @@
 """Presets: named :class:`TrainConfig` objects (override any field with ``--set``).
 
 - ``neuralangelo``: the official settings (DESIGN.md section 1), for GPUs: 500k steps.
-- ``neuralangelo-fast``: our default for a 2-core CPU: 3000 steps, 7.5 minutes of training for
-  Spot at 200 px (Chamfer 0.0026) and 13 for DTU at 400 px. A 6000-step schedule
-  (level_steps 300) reached step 5186 of Spot in 15 minutes: Chamfer 0.0024.
+- ``neuralangelo-fast``: our default for a 2-core CPU: 3000 schedule steps, or the schedule
+  laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
+  (``sampling.prune_weight``) and the learning rate decays late. 10 minutes of Spot at
+  200 px: 8506 steps, Chamfer 0.0015; 15 minutes of DTU scan 24 at 400 px: 6504 steps,
+  held-out PSNR 24.5 dB.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
