@@ -4,7 +4,7 @@
 - ``neuralangelo-fast``: our default for a 2-core CPU: 3000 schedule steps, or the schedule
   laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
   (``sampling.prune_weight``) and the learning rate decays late. 10 minutes of Spot at
-  200 px: 8506 steps, Chamfer 0.0015; 15 minutes of DTU scan 24 at 400 px: 6504 steps,
+  200 px: 8382 steps, Chamfer 0.0016; 15 minutes of DTU scan 24 at 400 px: 6504 steps,
   held-out PSNR 24.5 dB.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
