@@ -14,37 +14,21 @@ import numpy as np
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
 from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
+from neuralsurf.train.run_folder import LOG, log_rows
 
 METRICS_GLOB = "metrics_*.json"
-
-
-def _rows(run_dir: Path) -> list[dict]:
-    """The JSON objects of ``log.jsonl`` (a line torn by a kill is skipped: the rest of the
-    log is still good)."""
-    path = run_dir / "log.jsonl"
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict):
-            rows.append(row)
-    return rows
 
 
 def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:
     """Training rows and validation rows of ``log.jsonl`` (fault, roll-back and warning rows
     are events, not points of a curve)."""
-    rows = _rows(run_dir)
+    rows = log_rows(run_dir / LOG)
     return [r for r in rows if "loss" in r], [r for r in rows if "val_psnr" in r]
 
 
 def read_warnings(run_dir: Path) -> list[str]:
     """The warnings training logged (``{"step", "warning"}`` rows of ``log.jsonl``)."""
-    return [str(r["warning"]) for r in _rows(run_dir) if "warning" in r]
+    return [str(r["warning"]) for r in log_rows(run_dir / LOG) if "warning" in r]
 
 
 def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:

@@ -21,6 +21,22 @@ from neuralsurf.errors import NeuralsurfError, where
 LOG = "log.jsonl"
 
 
+def log_rows(path: Path) -> list[dict]:
+    """The JSON objects of a ``log.jsonl`` (a line torn by a kill is skipped: the rest of the
+    log is still good)."""
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
 def log_row(metrics: dict) -> dict[str, float]:
     """A step's metrics as numbers for the log, with the batch PSNR from its MSE."""
     out = {k: float(v) for k, v in metrics.items() if k != "mse"}
@@ -57,15 +73,8 @@ class RunFolder:
         log = self.path / LOG
         if not log.exists():
             return
-        kept = []
-        for line in log.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(row, dict) and row.get("step", 0) <= step:
-                kept.append(line)
-        atomic_write_text(log, "".join(f"{line}\n" for line in kept))
+        kept = [row for row in log_rows(log) if row.get("step", 0) <= step]
+        atomic_write_text(log, "".join(json.dumps(row) + "\n" for row in kept))
 
     def log(self, row: dict) -> None:
         """One row of ``log.jsonl``, flushed."""
