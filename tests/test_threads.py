@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from neuralsurf.train.threads import ThreadShare, available_cores, machine_busy_seconds, threads_for
+from neuralsurf.cores import available_cores
+from neuralsurf.train.threads import ThreadShare, machine_busy_seconds, threads_for
 
 
 def write_stat(path, busy_ticks: int, cores: int) -> None:

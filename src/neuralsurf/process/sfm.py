@@ -11,7 +11,6 @@ one camera at one zoom. Matching is exhaustive (every pair) or sequential (each 
 from __future__ import annotations
 
 import contextlib
-import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Literal
 
 import pycolmap
 
+from neuralsurf.cores import available_cores
 from neuralsurf.errors import NeuralsurfError
 
 Matcher = Literal["exhaustive", "sequential", "auto"]
@@ -45,10 +45,6 @@ def colmap_log(verbose: bool) -> Iterator[None]:
         logging.minloglevel = previous
 
 
-def threads() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def choose_matcher(matcher: Matcher, n_images: int, from_video: bool) -> tuple[str, str]:
     """The matcher to run and why: ``auto`` is sequential for videos and large photo sets."""
     if matcher != "auto":
@@ -73,7 +69,7 @@ def extract_features(
     the camera and the others reuse it.
     """
     options = pycolmap.FeatureExtractionOptions()
-    options.num_threads = threads()
+    options.num_threads = available_cores()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = CAMERA_MODEL
     for start in range(0, len(names), chunk):
@@ -96,7 +92,7 @@ def extract_features(
 def match_features(database: Path, matcher: Literal["exhaustive", "sequential"]) -> None:
     """Match features between image pairs and keep the geometrically verified matches."""
     options = pycolmap.FeatureMatchingOptions()
-    options.num_threads = threads()
+    options.num_threads = available_cores()
     match matcher:
         case "exhaustive":
             pycolmap.match_exhaustive(database, matching_options=options)
@@ -133,7 +129,7 @@ def map_images(
     ``relaxed`` lowers the inlier thresholds (see :data:`RELAXED_POSE_INLIERS`).
     """
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = threads()
+    options.num_threads = available_cores()
     options.random_seed = seed
     if relaxed:
         options.mapper.init_min_num_inliers = RELAXED_INIT_INLIERS

@@ -18,11 +18,9 @@ from pathlib import Path
 
 import torch
 
+from neuralsurf.cores import available_cores
+
 STAT = Path("/proc/stat")
-
-
-def available_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def machine_busy_seconds(stat: Path = STAT) -> float | None:

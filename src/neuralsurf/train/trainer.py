@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from neuralsurf import distributed
+from neuralsurf.cores import available_cores
 from neuralsurf.data.scene import Scene
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
@@ -50,7 +51,7 @@ from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_imp
 from neuralsurf.train.preflight import check_fits, check_memory
 from neuralsurf.train.run_folder import RunFolder, log_row
 from neuralsurf.train.schedules import growth_of, step_values
-from neuralsurf.train.threads import ThreadShare, available_cores
+from neuralsurf.train.threads import ThreadShare
 from neuralsurf.train.validation import validation_view
 from neuralsurf.train.watch import SurfaceWatch
 
