@@ -25,11 +25,11 @@ from pathlib import Path
 
 import torch
 
+from neuralsurf.checkpoint import CHECKPOINT
 from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
-from neuralsurf.train.checkpoint import CHECKPOINT
 
 
 def measure(run_dir: Path, checkpoint: Path, gt, resolution: int, tau: float) -> dict:

@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuralsurf.checkpoint import CHECKPOINT
 from neuralsurf.chunks import Chunks
 from neuralsurf.eval.image import psnr, ssim
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
-from neuralsurf.train.checkpoint import CHECKPOINT
 
 
 def spread(n: int, k: int) -> list[int]:

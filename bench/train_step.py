@@ -16,10 +16,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.native import use_cpu_settings
-from neuralsurf.train.config import apply_overrides
-from neuralsurf.train.presets import preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.settings.config import apply_overrides
+from neuralsurf.settings.presets import preset
+from neuralsurf.train.trainer import Trainer
 
 TAPS = {"tetra4": 5, "central6": 7, "analytical": 1}
 

@@ -19,6 +19,7 @@ from tiny import tiny_config
 from torch import nn
 
 from neuralsurf.cli import main
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.encoding.hashgrid import HashGridConfig
 from neuralsurf.field.background import BackgroundConfig
 from neuralsurf.field.color import ColorConfig
@@ -27,7 +28,7 @@ from neuralsurf.field.sdf import SDFConfig
 from neuralsurf.mesh import save_mesh
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.render.renderer import FieldState, SamplingConfig
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.train.trainer import Trainer
 
 # -- cameras and captures -----------------------------------------------------------------
 

@@ -14,7 +14,8 @@ import torch
 from tiny import DDP_SCENE, ddp_config
 
 from neuralsurf import distributed
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.data.spec import DataSpec
+from neuralsurf.train.trainer import Trainer
 
 
 def main() -> None:

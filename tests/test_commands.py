@@ -10,7 +10,8 @@ import pytest
 from tiny import tiny_config
 
 from neuralsurf.cli import main
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.data.spec import DataSpec
+from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:torus?views=9&size=16"
 

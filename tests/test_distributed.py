@@ -16,10 +16,11 @@ import numpy as np
 import torch
 from tiny import DDP_SCENE, TINY_SET, ddp_config
 
+from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.mesh import load_mesh
-from neuralsurf.train.checkpoint import load_checkpoint
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.train.trainer import Trainer
 
 WORKER = Path(__file__).with_name("ddp_worker.py")
 STEPS = 6

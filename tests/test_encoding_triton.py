@@ -18,8 +18,8 @@ import torch
 
 from neuralsurf.encoding import triton as triton_encoding
 from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig, hash_encode
-from neuralsurf.train.config import apply_overrides
-from neuralsurf.train.presets import preset
+from neuralsurf.settings.config import apply_overrides
+from neuralsurf.settings.presets import preset
 
 PARITY = Path(__file__).with_name("triton_parity.py")
 

@@ -15,11 +15,12 @@ import pytest
 import torch
 from tiny import TINY_SET
 
+from neuralsurf.checkpoint import load_checkpoint
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.train.checkpoint import load_checkpoint
-from neuralsurf.train.config import apply_overrides
-from neuralsurf.train.presets import preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.settings.config import apply_overrides
+from neuralsurf.settings.presets import preset
+from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:sphere?views=8&size=24"
 # A larger table makes every checkpoint write take a while, so kills land inside writes; one

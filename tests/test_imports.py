@@ -144,3 +144,31 @@ def test_capture_module_is_a_light_leaf():
         "neuralsurf.data.capture",
         "neuralsurf.errors",
     }
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        node = todo.pop()
+        if node not in seen:
+            seen.add(node)
+            todo.extend(graph.get(node, ()))
+    return seen
+
+
+def test_a_finished_run_is_opened_without_the_trainer():
+    """``render``, ``mesh``, ``eval`` and ``view`` open a run folder (``neuralsurf.run``: the
+    settings, the checkpoint, the model at its last step) without reaching ``train/``: the
+    training loop is one job, opening its result another."""
+    graph = import_graph()
+    for start in (
+        "neuralsurf.run",
+        "neuralsurf.commands.render",
+        "neuralsurf.commands.mesh",
+        "neuralsurf.commands.eval",
+    ):
+        bad = sorted(m for m in reachable(graph, start) if m.startswith("neuralsurf.train"))
+        assert not bad, f"{start} reaches {bad}"
+    loaded = imports_after("import neuralsurf.commands.render")
+    assert not [m for m in loaded if m.startswith("neuralsurf.train")]
+    assert "neuralsurf.run" in loaded

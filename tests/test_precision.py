@@ -5,7 +5,7 @@ import torch
 
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.color import ColorConfig, ColorNetwork
-from neuralsurf.train.config import TrainConfig, apply_overrides
+from neuralsurf.settings.config import TrainConfig, apply_overrides
 
 
 def _inputs(n: int = 512, feature_dim: int = 16):

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from neuralsurf.encoding.hashgrid import HashGridConfig, growth_factor, level_resolutions
-from neuralsurf.train.schedules import (
+from neuralsurf.settings.schedules import (
     ScheduleConfig,
     active_levels,
     cos_anneal,

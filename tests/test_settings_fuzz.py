@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from tiny import TINY_SET
 
 from neuralsurf.cli import main
-from neuralsurf.train.config import TrainConfig
+from neuralsurf.settings.config import TrainConfig
 
 SCENE = "synthetic:torus?views=6&size=16"
 

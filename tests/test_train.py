@@ -11,18 +11,19 @@ import pytest
 import torch
 from tiny import TINY_SET, tiny_config
 
+from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.train.checkpoint import load_checkpoint
-from neuralsurf.train.config import (
+from neuralsurf.settings.config import (
     TrainConfig,
     apply_overrides,
     from_dict,
     save_json,
     to_dict,
 )
-from neuralsurf.train.presets import PRESETS, preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.settings.presets import PRESETS, preset
+from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:sphere?views=8&size=24"
 

@@ -17,11 +17,12 @@ from builders import make_rig, write_rgb, write_transforms_capture
 from tiny import TINY_SET
 
 from neuralsurf.cli import main
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.lock import folder_lock
 from neuralsurf.process.pipeline import MARKER, clean_leftovers
-from neuralsurf.train.config import apply_overrides
-from neuralsurf.train.presets import preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.settings.config import apply_overrides
+from neuralsurf.settings.presets import preset
+from neuralsurf.train.trainer import Trainer
 
 TINY = [a for item in TINY_SET for a in ("--set", item)]
 

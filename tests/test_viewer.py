@@ -25,10 +25,10 @@ import torch
 from PIL import Image
 from tiny import TINY_SET
 
+from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
 from neuralsurf.render.image import render_view
 from neuralsurf.run import open_run
-from neuralsurf.train.checkpoint import load_checkpoint
 from neuralsurf.viewer.gate import GateClosed, StepGate
 from neuralsurf.viewer.geometry import (
     Similarity,

@@ -42,8 +42,8 @@ DDP_SET = [
 
 
 def ddp_config(iterations: int):
-    from neuralsurf.train.config import apply_overrides
-    from neuralsurf.train.presets import preset
+    from neuralsurf.settings.config import apply_overrides
+    from neuralsurf.settings.presets import preset
 
     cfg = apply_overrides(preset("neuralangelo-fast"), DDP_SET)
     cfg.schedule.iterations = iterations
@@ -57,7 +57,7 @@ def tiny_config(iterations: int = 30, **schedule):
     from neuralsurf.encoding.hashgrid import HashGridConfig
     from neuralsurf.field.color import ColorConfig
     from neuralsurf.render.renderer import SamplingConfig
-    from neuralsurf.train.presets import preset
+    from neuralsurf.settings.presets import preset
 
     cfg = preset("neuralangelo-fast")
     cfg.model.sdf.grid = HashGridConfig(

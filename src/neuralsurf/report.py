@@ -14,9 +14,25 @@ import numpy as np
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
 from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
-from neuralsurf.train.run_folder import LOG, log_rows
 
 METRICS_GLOB = "metrics_*.json"
+LOG = "log.jsonl"  # one JSON object per logged step or event, written by training
+
+
+def log_rows(path: Path) -> list[dict]:
+    """The JSON objects of a ``log.jsonl`` (a line torn by a kill is skipped: the rest of the
+    log is still good)."""
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
 
 
 def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:

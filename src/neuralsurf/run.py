@@ -4,7 +4,7 @@
     >>> mesh = r.mesh(resolution=512)  # world coordinates
     >>> img = r.render(K, c2w, 640, 480)  # K (3, 3), c2w (4, 4) in the normalised frame
 
-The checkpoint layout is :mod:`neuralsurf.train.checkpoint`'s; the model is rebuilt from the
+The checkpoint layout is :mod:`neuralsurf.checkpoint`'s; the model is rebuilt from the
 run's :class:`TrainConfig`. Nothing here trains: the trainer is not imported.
 """
 
@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuralsurf.checkpoint import CHECKPOINT, load_checkpoint
 from neuralsurf.chunks import Chunks
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.device import pick_device
@@ -32,10 +33,9 @@ from neuralsurf.mesh.extract import (
 from neuralsurf.render.image import ImageRender, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
-from neuralsurf.train.checkpoint import CHECKPOINT, load_checkpoint
-from neuralsurf.train.config import TrainConfig, check, from_dict
-from neuralsurf.train.field_state import build_model, field_state, resolutions_of
-from neuralsurf.train.schedules import growth_of, step_values
+from neuralsurf.settings.config import TrainConfig, check, from_dict
+from neuralsurf.settings.field_state import build_model, field_state, resolutions_of
+from neuralsurf.settings.schedules import growth_of, step_values
 
 
 class NoSurfaceError(NeuralsurfError):

@@ -10,17 +10,17 @@ import argparse
 import json
 from pathlib import Path
 
-from neuralsurf.atomic import check_writable
+from neuralsurf.atomic import atomic_write_text, check_writable
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.data.synthetic import shape as synthetic_shape
 from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.lock import folder_lock
 from neuralsurf.mesh import Mesh, save_mesh
 from neuralsurf.report import write_report
 from neuralsurf.run import open_run
-from neuralsurf.train.checkpoint import atomic_write_text
-from neuralsurf.train.config import apply_overrides, check_length
-from neuralsurf.train.presets import preset
-from neuralsurf.train.trainer import DataSpec, Trainer
+from neuralsurf.settings.config import apply_overrides, check_length
+from neuralsurf.settings.presets import preset
+from neuralsurf.train.trainer import Trainer
 
 
 def demo_config(iterations: int):

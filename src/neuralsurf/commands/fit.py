@@ -19,8 +19,8 @@ from neuralsurf.mesh import Mesh, save_mesh, texture
 from neuralsurf.mesh.bake import PREVIEW, preview
 from neuralsurf.report import write_report
 from neuralsurf.run import NoSurfaceError, Run, open_run
-from neuralsurf.train.config import apply_overrides, check_length, describe_settings
-from neuralsurf.train.presets import PRESETS, preset
+from neuralsurf.settings.config import apply_overrides, check_length, describe_settings
+from neuralsurf.settings.presets import PRESETS, preset
 from neuralsurf.train.trainer import Trainer
 from neuralsurf.viewer.options import (
     add_viewer_options,

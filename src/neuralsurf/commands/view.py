@@ -7,8 +7,8 @@ import signal
 import time
 from pathlib import Path
 
+from neuralsurf.checkpoint import CHECKPOINT
 from neuralsurf.errors import NeuralsurfError, where
-from neuralsurf.train.checkpoint import CHECKPOINT
 from neuralsurf.viewer.options import add_viewer_options, announce, check_port, require_viser
 
 

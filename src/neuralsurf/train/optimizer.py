@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from neuralsurf.train.schedules import ScheduleConfig
+from neuralsurf.settings.schedules import ScheduleConfig
 
 
 def adamw_implementation(device: torch.device) -> dict:

@@ -8,7 +8,7 @@ import torch
 
 from neuralsurf.data.scene import Scene
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.train.config import TrainConfig
+from neuralsurf.settings.config import TrainConfig
 
 
 def check_fits(cfg: TrainConfig, scene: Scene) -> None:

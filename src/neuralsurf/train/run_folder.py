@@ -17,24 +17,7 @@ import torch
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text, problem
 from neuralsurf.errors import NeuralsurfError, where
-
-LOG = "log.jsonl"
-
-
-def log_rows(path: Path) -> list[dict]:
-    """The JSON objects of a ``log.jsonl`` (a line torn by a kill is skipped: the rest of the
-    log is still good)."""
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict):
-            rows.append(row)
-    return rows
+from neuralsurf.report import LOG, log_rows
 
 
 def log_row(metrics: dict) -> dict[str, float]:

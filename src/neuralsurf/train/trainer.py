@@ -1,6 +1,6 @@
 """The training loop: rays from all images, schedules applied in one spot, logs, checkpoints.
 
-The checkpoint (``checkpoint.pt``, :mod:`neuralsurf.train.checkpoint`) is written atomically
+The checkpoint (``checkpoint.pt``, :mod:`neuralsurf.checkpoint`) is written atomically
 at the start, every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM and at the end; the rest of
 the run folder by :mod:`neuralsurf.train.run_folder`. A step whose loss or gradient is not
 finite is skipped, and repeated ones roll back (:mod:`neuralsurf.train.faults`). Under
@@ -22,6 +22,14 @@ import torch
 from tqdm import tqdm
 
 from neuralsurf import distributed
+from neuralsurf.checkpoint import (
+    CHECKPOINT,
+    load_checkpoint,
+    restore_rng,
+    rng_state,
+    save_checkpoint,
+    trained_steps,
+)
 from neuralsurf.cores import available_cores
 from neuralsurf.data.scene import Scene
 from neuralsurf.data.spec import DataSpec, fingerprint
@@ -30,27 +38,19 @@ from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, render_rays
-from neuralsurf.train import losses
-from neuralsurf.train.checkpoint import (
-    CHECKPOINT,
-    load_checkpoint,
-    restore_rng,
-    rng_state,
-    save_checkpoint,
-    trained_steps,
-)
-from neuralsurf.train.config import TrainConfig, check, from_dict, save_json, to_dict
-from neuralsurf.train.faults import FaultPolicy
-from neuralsurf.train.field_state import (
+from neuralsurf.settings.config import TrainConfig, check, from_dict, save_json, to_dict
+from neuralsurf.settings.field_state import (
     build_model,
     field_state,
     resolutions_of,
     use_background,
 )
+from neuralsurf.settings.schedules import growth_of, step_values
+from neuralsurf.train import losses
+from neuralsurf.train.faults import FaultPolicy
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
 from neuralsurf.train.preflight import check_fits, check_memory
 from neuralsurf.train.run_folder import RunFolder, log_row
-from neuralsurf.train.schedules import growth_of, step_values
 from neuralsurf.train.threads import ThreadShare
 from neuralsurf.train.validation import validation_view
 from neuralsurf.train.watch import SurfaceWatch
@@ -380,6 +380,11 @@ class Trainer:
     # -- the loop --------------------------------------------------------------------------
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
+
+    @property
+    def signalled(self) -> bool:
+        """Whether a signal (Ctrl-C, SIGTERM) asked training to stop."""
+        return self._stop_signal is not None
 
     def _stop_reason(self, budget: float | None, by_time: bool) -> str | None:
         """Why training stops before this step, if it does: every process stops at the

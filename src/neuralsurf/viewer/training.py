@@ -124,7 +124,7 @@ class TrainingViewer:
             print(f"viewer: training paused at step {trainer.step}", flush=True)
             before = self.gate.slices
             # A signal (Ctrl-C, SIGTERM) ends the pause: the trainer then stops and saves.
-            while self.paused and getattr(trainer, "_stop_signal", None) is None:
+            while self.paused and not trainer.signalled:
                 self.gate.serve_for(0.1)
                 if self._save.is_set():
                     self._save_now()

@@ -25,8 +25,8 @@ from neuralsurf.field.color import ColorConfig
 from neuralsurf.field.model import ModelConfig
 from neuralsurf.field.sdf import SDFConfig
 from neuralsurf.render.renderer import SamplingConfig
-from neuralsurf.train.config import TrainConfig
-from neuralsurf.train.schedules import ScheduleConfig
+from neuralsurf.settings.config import TrainConfig
+from neuralsurf.settings.schedules import ScheduleConfig
 
 
 def neuralangelo() -> TrainConfig:

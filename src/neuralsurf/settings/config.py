@@ -16,7 +16,7 @@ from neuralsurf.bounds import check_bounds, setting
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.model import ModelConfig
 from neuralsurf.render.renderer import SamplingConfig
-from neuralsurf.train.schedules import ScheduleConfig
+from neuralsurf.settings.schedules import ScheduleConfig
 
 
 @dataclass

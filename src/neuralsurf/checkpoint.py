@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from neuralsurf.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401 - re-exported
+from neuralsurf.atomic import atomic_write_bytes
 from neuralsurf.errors import NeuralsurfError, where
 
 CHECKPOINT = "checkpoint.pt"

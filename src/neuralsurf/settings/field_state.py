@@ -1,5 +1,5 @@
 """A model built from a config, and what the renderer needs of it at a step: the active hash
-levels as a mask, eps, the cos-annealing ratio (from :func:`neuralsurf.train.schedules.
+levels as a mask, eps, the cos-annealing ratio (from :func:`neuralsurf.settings.schedules.
 step_values`). Shared by the trainer and by :mod:`neuralsurf.run` (finished runs)."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import torch
 from neuralsurf.data.scene import Scene
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.renderer import FieldState
-from neuralsurf.train.config import TrainConfig
-from neuralsurf.train.schedules import StepValues
+from neuralsurf.settings.config import TrainConfig
+from neuralsurf.settings.schedules import StepValues
 
 
 def use_background(cfg: TrainConfig, scene: Scene) -> bool:
