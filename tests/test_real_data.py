@@ -178,13 +178,17 @@ def test_fox_undistortion_matches_opencv(fox, shared_data):
 
 
 def test_fox_normalisation(fox):
-    """instant-NGP's unit cube (scale 0.33, offset 0.5) and its circumscribed sphere: the
-    cameras-only sphere (radius 0.90) held 1.5 % of the SfM points of the fox's photos."""
+    """instant-NGP's unit cube (scale 0.33, offset 0.5) and its circumscribed sphere, grown
+    because the scene extends past it (aabb_scale 4) as far as the nearest camera allows:
+    the fox's snout lies 1.08 times the cube's circumscribed radius out (SfM points of its
+    photos), and the cameras-only sphere (radius 0.90) held 1.5 % of those points."""
     capture, scene = fox
     assert scene.normalization.rule == "format"
-    assert scene.normalization.radius == pytest.approx(0.5 / 0.33 * 3**0.5)
+    nearest = np.linalg.norm(capture.c2w[:, :3, 3], axis=1).min()
+    assert scene.normalization.radius == pytest.approx(0.9 * nearest)
+    assert scene.normalization.radius > 1.25 * 0.5 / 0.33 * 3**0.5
     np.testing.assert_allclose(scene.normalization.center, 0.0)
-    assert torch.all(scene.c2w[:, :3, 3].norm(dim=-1) > 1.4)
+    assert torch.all(scene.c2w[:, :3, 3].norm(dim=-1) > 1.1)
     assert any("aabb_scale" in note for note in capture.notes)
 
 

@@ -22,6 +22,8 @@ from neuralsurf.data.load import load_capture
 from neuralsurf.data.normalize import normalize
 from neuralsurf.data.scene import build_scene
 
+NGP_RADIUS = 0.5 / 0.33 * 3**0.5  # the circumscribed sphere of instant-NGP's default unit cube
+
 POINTS = np.random.default_rng(7).uniform(-0.6, 0.6, (40, 3))  # world points near the origin
 
 
@@ -66,6 +68,28 @@ def test_transforms_cameras_match_the_rig(write_transforms):
         np.testing.assert_allclose(uv, want_uv, atol=1e-4)
         # Depths are in normalised units: world depth / radius.
         np.testing.assert_allclose(z * scene.normalization.radius, want_z, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("aabb_scale", "distance", "radius"),
+    [
+        (1, 10.0, 1.0),  # the object fits the cube: its circumscribed sphere
+        (4, 10.0, 1.5),  # the scene extends past it: grown, up to 1.5 times
+        (4, 4.0, 0.9 * 4.0 / NGP_RADIUS),  # grown as far as the cameras' clearance allows
+        (4, 2.5, 0.9 * 2.5 / NGP_RADIUS),  # cameras inside the cube's sphere: cut to clear them
+    ],
+)
+def test_instant_ngp_region_of_interest(write_transforms, aabb_scale, distance, radius):
+    """instant-NGP captures (``aabb_scale``) are normalised by NGP's unit cube (default scale
+    0.33 and offset 0.5: centred on the origin), whose circumscribed sphere an unbounded
+    scene's objects poke out of towards the cameras (the fox's snout does)."""
+    root = write_transforms(make_rig(distance=distance))
+    data = json.loads((root / "transforms.json").read_text())
+    (root / "transforms.json").write_text(json.dumps(data | {"aabb_scale": aabb_scale}))
+    norm = load_scene(root, split="all").normalization
+    assert norm.rule == "format" and "instant-NGP unit cube" in norm.detail
+    np.testing.assert_allclose(norm.center, 0.0, atol=1e-12)
+    assert norm.radius == pytest.approx(radius * NGP_RADIUS)
 
 
 def test_transforms_sphere_keys_set_the_normalised_frame(write_transforms, tmp_path):
