@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
+
+if TYPE_CHECKING:
+    from neuralsurf.render.renderer import RenderOutput
+    from neuralsurf.settings.schedules import ScheduleConfig
 
 
 def rgb_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -37,3 +43,30 @@ def mask_bce(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of the rendered opacity against the object mask. (R,), (R,)."""
     o = opacity.clamp(1e-3, 1.0 - 1e-3)
     return torch.nn.functional.binary_cross_entropy(o, mask.to(o.dtype))
+
+
+def step_loss(
+    out: RenderOutput,
+    target: torch.Tensor,
+    mask: torch.Tensor | None,
+    schedule: ScheduleConfig,
+    curvature_weight: float,
+    counted: torch.Tensor,
+    count: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """A training step's loss and its terms (detached): colour, eikonal, curvature (when the
+    render computed the Laplacian) and mask (when ``mask``, the rays' object mask, is given).
+    ``counted``: (R, S) each sample's weight in the per-sample means, ``count`` as in
+    :func:`eikonal`."""
+    zero = torch.zeros((), device=target.device)
+    l_rgb = rgb_l1(out.rgb, target)
+    l_eik = eikonal(out.gradient, counted, count)
+    l_curv = zero if out.laplacian is None else curvature(out.laplacian, counted, count)
+    l_mask = zero if mask is None else mask_bce(out.opacity, mask)
+    loss = l_rgb + schedule.eikonal_weight * l_eik
+    if out.laplacian is not None:
+        loss = loss + curvature_weight * l_curv
+    if mask is not None:
+        loss = loss + schedule.mask_weight * l_mask
+    parts = {"rgb_l1": l_rgb, "eikonal": l_eik, "curvature": l_curv, "mask": l_mask}
+    return loss, {k: v.detach() for k, v in parts.items()}

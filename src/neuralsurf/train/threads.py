@@ -79,3 +79,18 @@ class ThreadShare:
         self.threads = wanted
         torch.set_num_threads(wanted)
         return wanted
+
+
+def training_threads(threads: int, device: torch.device, local_world: int) -> ThreadShare | None:
+    """Set a training's intra-op threads: ``threads`` when given (> 0), a share of the cores
+    per process under torchrun on a CPU; alone on a CPU (``threads=0``) every core, given
+    back while other work keeps some busy: the returned :class:`ThreadShare` (else None)."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+        return None
+    if device.type != "cpu":
+        return None
+    if local_world > 1:
+        torch.set_num_threads(max(1, available_cores() // local_world))
+        return None
+    return ThreadShare(available_cores())

@@ -30,8 +30,6 @@ from neuralsurf.checkpoint import (
     save_checkpoint,
     trained_steps,
 )
-from neuralsurf.cores import available_cores
-from neuralsurf.data.scene import Scene
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.errors import NeuralsurfError, where
@@ -51,8 +49,8 @@ from neuralsurf.train.faults import FaultPolicy
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
 from neuralsurf.train.preflight import check_fits, check_memory
 from neuralsurf.train.run_folder import RunFolder, log_row
-from neuralsurf.train.threads import ThreadShare
-from neuralsurf.train.validation import validation_view
+from neuralsurf.train.threads import training_threads
+from neuralsurf.train.validation import held_out_scene, validation_view
 from neuralsurf.train.watch import SurfaceWatch
 
 
@@ -99,29 +97,10 @@ class Trainer:
                 f"processes ({self.group.world})"
             )
         self.device = pick_device(cfg.device, self.group.local_rank)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
-        elif self.device.type == "cpu" and self.group.local_world > 1:
-            torch.set_num_threads(max(1, available_cores() // self.group.local_world))
-        # Alone, a CPU training uses every core; beside other work it gives cores back
-        # (spin-waiting threads on shared cores cost both sides, see train/threads.py).
-        self.thread_share = None
-        if self.device.type == "cpu" and cfg.threads == 0 and self.group.local_world == 1:
-            self.thread_share = ThreadShare(available_cores())
+        self.thread_share = training_threads(cfg.threads, self.device, self.group.local_world)
         self._seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
-        self.val_scene: Scene | None = None
-        try:
-            self.val_scene = data.load("test", cfg.downscale)
-        except NeuralsurfError as exc:
-            # No held-out split is normal (validation then shows a training view); a held-out
-            # image that cannot be read is not, and silently validating on training views
-            # would hide it.
-            if "split has no views" not in str(exc) and self.group.main:
-                tqdm.write(
-                    f"warning: no held-out validation (validating on a training view): {exc}",
-                    file=sys.stderr,
-                )
+        self.val_scene = held_out_scene(data, cfg.downscale, self.group.main)
         check_fits(cfg, self.val_scene or self.scene)
         self.fingerprint = fingerprint(self.scene)
         if state is not None and state.get("fingerprint") not in (None, self.fingerprint):
@@ -299,17 +278,12 @@ class Trainer:
         if self.group.active:
             n_valid = self.group.sum([float(counted.sum())], self.device)[0]
             per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
-        l_rgb = losses.rgb_l1(out.rgb, target)
-        l_eik = losses.eikonal(out.gradient, counted, per_process)
-        loss = l_rgb + cfg.schedule.eikonal_weight * l_eik
-        l_curv = torch.zeros(())
-        if out.laplacian is not None:
-            l_curv = losses.curvature(out.laplacian, counted, per_process)
-            loss = loss + values.curvature_weight * l_curv
-        l_mask = torch.zeros(())
+        mask = None
         if cfg.schedule.mask_weight > 0 and self.masks is not None:
-            l_mask = losses.mask_bce(out.opacity, self.masks[idx_d, rows_d, cols_d])
-            loss = loss + cfg.schedule.mask_weight * l_mask
+            mask = self.masks[idx_d, rows_d, cols_d]
+        loss, parts = losses.step_loss(
+            out, target, mask, cfg.schedule, values.curvature_weight, counted, per_process
+        )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         fault = self._non_finite(loss)
@@ -321,10 +295,7 @@ class Trainer:
         # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
             "loss": loss.detach(),
-            "rgb_l1": l_rgb.detach(),
-            "eikonal": l_eik.detach(),
-            "curvature": l_curv.detach(),
-            "mask": l_mask.detach(),
+            **parts,
             "mse": ((out.rgb.detach() - target) ** 2).mean(),
             "lr": lr,
             "inv_s": self.model.inv_s().detach(),

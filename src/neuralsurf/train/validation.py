@@ -3,14 +3,33 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import torch
+from tqdm import tqdm
 
 from neuralsurf.data.scene import Scene
+from neuralsurf.data.spec import DataSpec
+from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.image import depth_to_image, normal_to_image, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig
+
+
+def held_out_scene(data: DataSpec, downscale: int, main: bool) -> Scene | None:
+    """The capture's held-out views, or None where it has none (validation then shows a
+    training view). A held-out image that cannot be read is not normal: that says so
+    (silently validating on training views would hide it)."""
+    try:
+        return data.load("test", downscale)
+    except NeuralsurfError as exc:
+        if "split has no views" not in str(exc) and main:
+            tqdm.write(
+                f"warning: no held-out validation (validating on a training view): {exc}",
+                file=sys.stderr,
+            )
+        return None
 
 
 def validation_view(
