@@ -37,7 +37,9 @@ class BackgroundConfig:
     enabled: bool | None = None
     """On/off; None = automatic: on unless the scene has a known background colour or masks."""
     encoding: Literal["fourier", "hashgrid"] = "fourier"
-    """``fourier`` (NeRF++, official) or ``hashgrid`` (contracted space, sharper and cheaper)."""
+    """``fourier`` (NeRF++, official) or ``hashgrid`` (contracted space, sharper and cheaper,
+    but on DTU it fit the training views' background, not the held-out ones: 22.9 dB held-out
+    against 24.5 for 15 minutes of the fast preset)."""
     grid: HashGridConfig = field(default_factory=_background_grid)
     """Hash-grid settings over the contracted cube [-2, 2]^3 (when ``encoding`` is
     ``hashgrid``)."""
