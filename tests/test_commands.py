@@ -42,8 +42,8 @@ def test_eval_images_scores_each_view_once(run, monkeypatch):
 
 
 def test_render_never_reaches_the_trainer(run, tmp_path):
-    """``render`` opens a run through :mod:`neuralsurf.run`: of ``train/`` it needs only what
-    describes the model (config, schedules, field state, checkpoint layout), not the trainer."""
+    """``render`` opens a run through :mod:`neuralsurf.run` (the settings, the checkpoint, the
+    model at its last step): no module of ``train/`` is loaded, not even its package."""
     out = tmp_path / "views"
     argv = ["render", str(run), "--max-views", "1", "--what", "rgb", "-o", str(out)]
     code = f"""
@@ -53,11 +53,12 @@ p = argparse.ArgumentParser()
 render.add_parser(p.add_subparsers())
 args = p.parse_args({argv!r})
 assert args.func(args) == 0
-print(" ".join(sorted(m for m in sys.modules if m.startswith("neuralsurf.train"))))
+print("loaded:", " ".join(sorted(m for m in sys.modules if m.startswith("neuralsurf."))))
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert len(list(out.glob("*_rgb.png"))) == 1
-    loaded = set(proc.stdout.split("\n")[-2].split())
-    model = {"config", "schedules", "field_state", "checkpoint"}
-    assert loaded == {"neuralsurf.train"} | {f"neuralsurf.train.{m}" for m in model}
+    (line,) = [line for line in proc.stdout.splitlines() if line.startswith("loaded:")]
+    loaded = set(line.split()[1:])
+    assert {"neuralsurf.run", "neuralsurf.checkpoint", "neuralsurf.settings.config"} <= loaded
+    assert not [m for m in loaded if m.startswith("neuralsurf.train")], loaded
