@@ -160,12 +160,15 @@ def test_a_short_fit_lowers_the_loss(tmp_path):
     assert load_checkpoint(run / "checkpoint.pt")["step"] == 30
 
 
-def test_resume_reproduces_the_next_step_exactly(tmp_path):
-    """A: N+1 steps in one go. B: N steps, checkpoint, a new Trainer resumes for one more."""
+@pytest.mark.parametrize("pixels", ["uniform", "error"])
+def test_resume_reproduces_the_next_step_exactly(tmp_path, pixels):
+    """A: N+1 steps in one go. B: N steps, checkpoint, a new Trainer resumes for one more
+    (with the error map of ``pixel_sampling=error`` restored too)."""
     n = 3
     # Schedules that do not depend on the number of iterations (no lr decay, no annealing),
     # so changing iterations from N to N+1 on resume changes nothing else.
     cfg = tiny_config(n + 1, decay_at=(), anneal_end=0.0)
+    cfg = dataclasses.replace(cfg, pixel_sampling=pixels, error_tile=4)
     a = Trainer(cfg, DataSpec(SCENE), tmp_path / "a")
     a.fit(progress=False)
     b_cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, iterations=n))

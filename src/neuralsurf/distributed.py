@@ -44,6 +44,14 @@ class Group:
         dist.all_reduce(t)
         return t.tolist()
 
+    def concat(self, t: torch.Tensor) -> torch.Tensor:
+        """Every process's ``t`` (of the same shape on each), concatenated in rank order."""
+        if not self.active:
+            return t
+        parts = [torch.empty_like(t) for _ in range(self.world)]
+        dist.all_gather(parts, t.contiguous())
+        return torch.cat(parts)
+
     def gather(self, obj: object) -> list[object] | None:
         """Every process's ``obj`` on rank 0 (None on the others)."""
         if not self.active:

@@ -37,6 +37,14 @@ class TrainConfig:
     rays_per_step: int = setting(512, 1, 131072)
     """Rays per optimisation step, drawn from all training images. With several processes
     (torchrun) this is the effective batch of all of them together: each renders its share."""
+    pixel_sampling: Literal["uniform", "error"] = "uniform"
+    """How a step's pixels are drawn from the training images: ``uniform`` over all of them,
+    or ``error``: ``error_uniform_share`` of them uniformly and the rest in proportion to the
+    colour error last seen in their tile of ``error_tile`` pixels (``train/pixels.py``)."""
+    error_tile: int = setting(8, 1, 4096)
+    """Tile size in pixels of the error map of ``pixel_sampling=error``."""
+    error_uniform_share: float = setting(0.5, 0, 1)
+    """Share of the rays of ``pixel_sampling=error`` drawn uniformly."""
     downscale: int = setting(1, 1, 1024)
     """Integer image downscale factor."""
     seed: int = setting(0, 0, 9223372036854775807)

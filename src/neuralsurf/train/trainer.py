@@ -47,6 +47,7 @@ from neuralsurf.settings.schedules import growth_of, step_values
 from neuralsurf.train import losses
 from neuralsurf.train.faults import FaultPolicy
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
+from neuralsurf.train.pixels import ErrorMap
 from neuralsurf.train.preflight import check_fits, check_memory
 from neuralsurf.train.run_folder import RunFolder, log_row
 from neuralsurf.train.threads import training_threads
@@ -129,6 +130,12 @@ class Trainer:
             self.occupancy = OccupancyGrid(
                 cfg.sampling.occupancy_res, cfg.sampling.occupancy_margin, self.device
             )
+        self.error_map = None
+        if cfg.pixel_sampling == "error":
+            s = self.scene
+            self.error_map = ErrorMap(
+                len(s), s.width, s.height, cfg.error_tile, cfg.error_uniform_share
+            )
         self.step = 0
         self.elapsed = 0.0
         self.faults = FaultPolicy(cfg.fault_patience, cfg.fault_lr_factor, cfg.fault_max_rollbacks)
@@ -179,6 +186,7 @@ class Trainer:
             },
             "occupancy": None if self.occupancy is None else self.occupancy.occupied.cpu(),
             "rng": rng_state(self.generator),
+            "error_map": None if self.error_map is None else self.error_map.state(),
         }
 
     def _load_weights(self, state: dict) -> None:
@@ -201,6 +209,8 @@ class Trainer:
         self.elapsed = float(state["elapsed"])
         self.faults.restore(state)
         restore_rng(state["rng"], self.generator)
+        if self.error_map is not None and state.get("error_map") is not None:
+            self.error_map.restore(state["error_map"])
 
     def save(self) -> None:
         if self.group.main:
@@ -223,9 +233,12 @@ class Trainer:
         """
         n = self.cfg.rays_per_step
         g = self.generator
-        idx = torch.randint(0, len(self.scene), (n,), generator=g)
-        cols = torch.randint(0, self.scene.width, (n,), generator=g)
-        rows = torch.randint(0, self.scene.height, (n,), generator=g)
+        if self.error_map is not None:
+            idx, cols, rows = self.error_map.draw(n, g)
+        else:
+            idx = torch.randint(0, len(self.scene), (n,), generator=g)
+            cols = torch.randint(0, self.scene.width, (n,), generator=g)
+            rows = torch.randint(0, self.scene.height, (n,), generator=g)
         keys = self.step * n + torch.arange(n, dtype=torch.int64)
         share = slice(
             self.group.rank * n // self.group.world, (self.group.rank + 1) * n // self.group.world
@@ -284,6 +297,10 @@ class Trainer:
         loss, parts = losses.step_loss(
             out, target, mask, cfg.schedule, values.curvature_weight, counted, per_process
         )
+        if self.error_map is not None:  # every process keeps the same map: of all the rays
+            drawn = self.group.concat(torch.stack([idx_d, cols_d, rows_d], -1)).cpu()
+            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
+            self.error_map.update(*drawn.unbind(-1), error)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         fault = self._non_finite(loss)

@@ -1,0 +1,67 @@
+"""Which pixels a step trains on: uniformly at random, or where the colour error is.
+
+:class:`ErrorMap` is instant-ngp's error map: every training image is cut into tiles of
+``tile`` x ``tile`` pixels, each tile remembers the colour error of the last rays drawn in it,
+and a share of each step's rays (``1 - uniform_share``) is drawn tile by tile in proportion
+to that error, the rest uniformly over all pixels so that every tile's error stays current.
+Rays go where the model is still wrong (edges, texture) instead of on the pixels it already
+matches (a plain background). The colour loss is not reweighted: the hard pixels count more
+on purpose, as in instant-ngp.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+class ErrorMap:
+    def __init__(self, n_images: int, width: int, height: int, tile: int, uniform_share: float):
+        self.n, self.width, self.height, self.tile = n_images, width, height, tile
+        self.uniform_share = uniform_share
+        self.tiles_x, self.tiles_y = math.ceil(width / tile), math.ceil(height / tile)
+        # Unvisited tiles start at 0; the first update sets every tile to that batch's mean
+        # error, so the error-driven draws explore until the uniform ones have seen a tile.
+        self.errors = torch.zeros(n_images * self.tiles_y * self.tiles_x)
+        self.started = False
+
+    def draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+        """``n`` pixels: image index, column and row, each (n,) long."""
+        n_err = 0 if not self.started else int(round(n * (1.0 - self.uniform_share)))
+        n_uni = n - n_err
+        idx = torch.randint(0, self.n, (n_uni,), generator=generator)
+        cols = torch.randint(0, self.width, (n_uni,), generator=generator)
+        rows = torch.randint(0, self.height, (n_uni,), generator=generator)
+        if n_err == 0:
+            return idx, cols, rows
+        cell = torch.multinomial(self.errors + 1e-8, n_err, replacement=True, generator=generator)
+        per_image = self.tiles_y * self.tiles_x
+        e_idx, rest = cell // per_image, cell % per_image
+        x0, y0 = (rest % self.tiles_x) * self.tile, (rest // self.tiles_x) * self.tile
+        # Tiles at the right and bottom edges may be narrower than ``tile``.
+        w = (self.width - x0).clamp(max=self.tile)
+        h = (self.height - y0).clamp(max=self.tile)
+        u = torch.rand(2, n_err, generator=generator)
+        e_cols = x0 + (u[0] * w).long().clamp(max=w - 1)
+        e_rows = y0 + (u[1] * h).long().clamp(max=h - 1)
+        return torch.cat([idx, e_idx]), torch.cat([cols, e_cols]), torch.cat([rows, e_rows])
+
+    def update(
+        self, idx: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor, error: torch.Tensor
+    ) -> None:
+        """Record each ray's colour error (R,) in its tile (the mean, where several rays of
+        the step fell in one)."""
+        error = error.detach().float().cpu()
+        if not self.started:
+            self.errors.fill_(float(error.mean()))
+            self.started = True
+        cell = (idx * self.tiles_y + rows // self.tile) * self.tiles_x + cols // self.tile
+        self.errors.scatter_reduce_(0, cell, error, reduce="mean", include_self=False)
+
+    def state(self) -> dict:
+        return {"errors": self.errors.clone(), "started": self.started}
+
+    def restore(self, state: dict) -> None:
+        self.errors = state["errors"].clone()
+        self.started = bool(state["started"])

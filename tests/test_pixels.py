@@ -1,0 +1,49 @@
+"""The error map of ``pixel_sampling=error``: pixels in bounds, drawn where the error is."""
+
+from __future__ import annotations
+
+import torch
+
+from neuralsurf.train.pixels import ErrorMap
+
+
+def test_draws_stay_inside_images_whose_size_is_not_a_multiple_of_the_tile():
+    m = ErrorMap(3, width=21, height=10, tile=8, uniform_share=0.25)
+    g = torch.Generator().manual_seed(0)
+    idx, cols, rows = m.draw(64, g)
+    m.update(idx, cols, rows, torch.rand(64, generator=g))
+    # The edge tiles (5 and 2 pixels wide) carry all the error now.
+    m.errors.zero_()
+    m.errors[m.tiles_x - 1] = 1.0  # image 0, top-right tile: columns 16..20
+    m.errors[(2 * m.tiles_y + 1) * m.tiles_x] = 1.0  # image 2, bottom-left: rows 8..9
+    idx, cols, rows = m.draw(4000, g)
+    assert idx.min() >= 0 and idx.max() < 3
+    assert cols.min() >= 0 and cols.max() < 21 and rows.min() >= 0 and rows.max() < 10
+    driven = slice(1000, None)  # the last 3/4 of the draws follow the error
+    in_a = (idx[driven] == 0) & (cols[driven] >= 16) & (rows[driven] < 8)
+    in_b = (idx[driven] == 2) & (cols[driven] < 8) & (rows[driven] >= 8)
+    assert bool((in_a | in_b).all())
+    assert set(cols[driven][in_a].tolist()) == set(range(16, 21))  # every column of the tile
+    assert set(rows[driven][in_b].tolist()) == {8, 9}
+
+
+def test_the_first_batch_sets_every_tile_and_later_ones_replace_their_tiles():
+    m = ErrorMap(2, width=16, height=16, tile=8, uniform_share=0.5)
+    g = torch.Generator().manual_seed(0)
+    idx, cols, rows = m.draw(10, g)
+    assert len(idx) == 10  # before any error is known every draw is uniform
+    two_rays = torch.tensor([0, 0]), torch.tensor([1, 2]), torch.tensor([1, 1])
+    m.update(*two_rays, torch.tensor([0.2, 0.4]))
+    torch.testing.assert_close(m.errors[1:], torch.full((7,), 0.3))
+    assert abs(float(m.errors[0]) - 0.3) < 1e-6  # the mean of the two rays in tile 0
+    m.update(torch.tensor([1]), torch.tensor([15]), torch.tensor([15]), torch.tensor([0.9]))
+    assert abs(float(m.errors[7]) - 0.9) < 1e-6
+    i, c, r = m.draw(20000, g)
+    counts = torch.bincount((i * 2 + r // 8) * 2 + c // 8, minlength=8).float()
+    # Half uniform (1/8 of it to each tile), half in proportion to 0.9 : 0.3 x 7.
+    expected = 0.5 / 8 + 0.5 * m.errors / m.errors.sum()
+    torch.testing.assert_close(counts / counts.sum(), expected, atol=0.01, rtol=0)
+    state = m.state()
+    other = ErrorMap(2, width=16, height=16, tile=8, uniform_share=0.5)
+    other.restore(state)
+    assert torch.equal(other.errors, m.errors) and other.started
