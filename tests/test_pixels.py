@@ -47,3 +47,19 @@ def test_the_first_batch_sets_every_tile_and_later_ones_replace_their_tiles():
     other = ErrorMap(2, width=16, height=16, tile=8, uniform_share=0.5)
     other.restore(state)
     assert torch.equal(other.errors, m.errors) and other.started
+
+
+def test_rays_whose_error_is_not_finite_leave_the_map_as_it_was():
+    m = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5)
+    ray = torch.tensor([0]), torch.tensor([0]), torch.tensor([0])
+    m.update(*ray, torch.tensor([float("nan")]))
+    assert not m.started and bool((m.errors == 0).all())
+    m.update(*ray, torch.tensor([0.5]))
+    m.update(
+        torch.tensor([0, 0]),
+        torch.tensor([0, 9]),
+        torch.tensor([0, 0]),
+        torch.tensor([float("inf"), 0.1]),
+    )
+    assert float(m.errors[0]) == 0.5 and abs(float(m.errors[1]) - 0.1) < 1e-6
+    m.draw(16, torch.Generator().manual_seed(0))  # still a distribution

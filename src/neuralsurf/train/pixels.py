@@ -51,8 +51,13 @@ class ErrorMap:
         self, idx: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor, error: torch.Tensor
     ) -> None:
         """Record each ray's colour error (R,) in its tile (the mean, where several rays of
-        the step fell in one)."""
+        the step fell in one); rays whose error is not finite are left out."""
         error = error.detach().float().cpu()
+        finite = torch.isfinite(error)
+        if not bool(finite.all()):
+            idx, cols, rows, error = idx[finite], cols[finite], rows[finite], error[finite]
+        if error.numel() == 0:
+            return
         if not self.started:
             self.errors.fill_(float(error.mean()))
             self.started = True

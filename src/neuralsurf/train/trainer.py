@@ -297,10 +297,6 @@ class Trainer:
         loss, parts = losses.step_loss(
             out, target, mask, cfg.schedule, values.curvature_weight, counted, per_process
         )
-        if self.error_map is not None:  # every process keeps the same map: of all the rays
-            drawn = self.group.concat(torch.stack([idx_d, cols_d, rows_d], -1)).cpu()
-            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
-            self.error_map.update(*drawn.unbind(-1), error)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         fault = self._non_finite(loss)
@@ -308,6 +304,10 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
         else:
             self.optimizer.step()
+        if self.error_map is not None and not fault:  # the same map on every process
+            drawn = self.group.concat(torch.stack([idx_d, cols_d, rows_d], -1)).cpu()
+            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
+            self.error_map.update(*drawn.unbind(-1), error)
         # Tensors stay on the device: converting them (a host sync each) waits for the steps
         # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
