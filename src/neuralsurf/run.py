@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralsurf.checkpoint import CHECKPOINT, load_checkpoint
+from neuralsurf.checkpoint import CHECKPOINT, load_weights, read_checkpoint
 from neuralsurf.chunks import Chunks
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.device import pick_device
@@ -33,7 +33,7 @@ from neuralsurf.mesh.extract import (
 from neuralsurf.render.image import ImageRender, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
-from neuralsurf.settings.config import TrainConfig, check, from_dict
+from neuralsurf.settings.config import TrainConfig
 from neuralsurf.settings.field_state import build_model, field_state, resolutions_of
 from neuralsurf.settings.schedules import growth_of, step_values
 
@@ -160,14 +160,6 @@ class Run:
         )
 
 
-def _first_problem(exc: RuntimeError) -> str:
-    """The first line of detail of a ``load_state_dict`` error (it lists every mismatch)."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    detail = lines[1] if len(lines) > 1 else lines[0] if lines else "unknown mismatch"
-    more = f" (and {len(lines) - 2} more)" if len(lines) > 2 else ""
-    return (detail[:200] + "..." if len(detail) > 200 else detail) + more
-
-
 def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | None = None) -> Run:
     """Open a run folder (its ``checkpoint.pt``, or another checkpoint file of it)."""
     path = Path(path)
@@ -175,39 +167,20 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
         what = "it is a file" if path.exists() else "it does not exist"
         raise NeuralsurfError(f"{where(path)} is not a run folder ({what})")
     file = Path(checkpoint) if checkpoint else path / CHECKPOINT
-    state = load_checkpoint(file)
-    try:
-        cfg = check(from_dict(TrainConfig, state["config"]))
-        scene = state["scene"]
-        model = build_model(cfg, scene["n_images"], scene["background"])
-        data = DataSpec(**state["data"])
-        step = int(state["step"])
-        to_world = np.asarray(scene["to_world"], np.float64).reshape(4, 4)
-        bg = scene["background_color"]
-    except NeuralsurfError as exc:
-        raise NeuralsurfError(
-            f"checkpoint {where(file)} has a config this version cannot use: {exc}"
-        ) from None
-    except (KeyError, TypeError, ValueError) as exc:
-        raise NeuralsurfError(
-            f"checkpoint {where(file)} is incomplete or damaged: {type(exc).__name__} {exc}"
-        ) from None
+    ck = read_checkpoint(file)
+    model = build_model(ck.cfg, ck.n_images, ck.background)
+    load_weights(file, model, ck.model)
     dev = pick_device(device)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise NeuralsurfError(
-            f"checkpoint {where(file)} does not match its config: {_first_problem(exc)}"
-        ) from None
     model.to(dev).eval()
+    bg = ck.background_color
     return Run(
         path,
-        cfg,
-        data,
+        ck.cfg,
+        ck.data,
         model,
-        step,
-        to_world,
+        ck.step,
+        ck.to_world,
         None if bg is None else torch.tensor(bg, device=dev),
         dev,
-        state.get("schedule_step"),
+        ck.schedule_step,
     )
