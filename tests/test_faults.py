@@ -156,7 +156,7 @@ def test_a_nan_step_is_skipped_and_logged(tmp_path, capsys):
     trainer = Trainer(tiny(12, checkpoint_every=4), DataSpec(SCENE), tmp_path / "run")
     poison(trainer, {6, 7})
     trainer.fit(progress=False)
-    assert trainer.step == 12 and finite(trainer) and trainer.lr_scale == 1.0
+    assert trainer.step == 12 and finite(trainer) and trainer.faults.lr_scale == 1.0
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if "fault" in r] == [6, 7]
     err = capsys.readouterr().err
@@ -176,7 +176,7 @@ def test_repeated_faults_roll_back_with_a_lower_learning_rate(tmp_path, capsys):
     trainer = Trainer(cfg, DataSpec(SCENE), tmp_path / "run")
     poison(trainer, {8, 9, 10})  # three in a row at steps 8-10: back to the step-5 checkpoint
     trainer.fit(progress=False)
-    assert trainer.step == 20 and trainer.rollbacks == 1 and trainer.lr_scale == 0.5
+    assert trainer.step == 20 and trainer.faults.rollbacks == 1 and trainer.faults.lr_scale == 0.5
     assert finite(trainer)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     back = [r for r in rows if "rollback_from" in r]

@@ -56,6 +56,15 @@ class Group:
         if self.active:
             dist.barrier()
 
+    def parallel(self, module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+        """``module`` in DistributedDataParallel (the processes' gradients averaged) when
+        there are several processes."""
+        if not self.active:
+            return module
+        return torch.nn.parallel.DistributedDataParallel(
+            module, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
 
 def from_env(device: str) -> Group:
     """Join the process group described by torchrun's environment (a no-op without it)."""

@@ -287,3 +287,15 @@ def render_rays(
     return RenderOutput(
         color, depth, normal, opacity, weights, grad, lap, valid, sel, sample_weight
     )
+
+
+class RayRenderer(torch.nn.Module):
+    """:func:`render_rays` as a module call, so that DistributedDataParallel sees the forward
+    pass whose backward it synchronises."""
+
+    def __init__(self, model: NeuralSurface):
+        super().__init__()
+        self.model = model
+
+    def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor, **kwargs) -> RenderOutput:
+        return render_rays(self.model, rays_o, rays_d, **kwargs)

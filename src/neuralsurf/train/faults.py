@@ -3,17 +3,30 @@
 Such a step is skipped (the trainer leaves the parameters untouched) and logged; after
 ``fault_patience`` of them in a row, training rolls back to the last checkpoint with the
 learning rate times ``fault_lr_factor``; after ``fault_max_rollbacks`` roll-backs it gives up
-with an error. The trainer calls :meth:`FaultPolicy.after_step` once per step.
+with an error. The trainer asks :func:`non_finite` and calls :meth:`FaultPolicy.after_step`
+once per step.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
+import torch
 from tqdm import tqdm
 
+from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError
+
+
+def non_finite(
+    loss: torch.Tensor, parameters: Iterable[torch.nn.Parameter], group: Group, device
+) -> bool:
+    """Whether the loss or any gradient is NaN/inf, on any process."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    norms = torch._foreach_norm(grads) if grads else []
+    bad = not bool(torch.isfinite(torch.stack([loss.detach(), *norms])).all())
+    return group.sum([float(bad)], device)[0] > 0
 
 
 class FaultPolicy:

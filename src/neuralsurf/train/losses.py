@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import torch
 
 if TYPE_CHECKING:
+    from neuralsurf.distributed import Group
     from neuralsurf.render.renderer import RenderOutput
     from neuralsurf.settings.schedules import ScheduleConfig
 
@@ -43,6 +44,18 @@ def mask_bce(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of the rendered opacity against the object mask. (R,), (R,)."""
     o = opacity.clamp(1e-3, 1.0 - 1e-3)
     return torch.nn.functional.binary_cross_entropy(o, mask.to(o.dtype))
+
+
+def per_process_count(
+    counted: torch.Tensor, group: Group, device: torch.device
+) -> torch.Tensor | None:
+    """The divisor of the per-sample means (``count`` of :func:`eikonal`) under several
+    processes: the samples of all of them over their number, since DDP averages the processes'
+    gradients. None for one process: each loss counts its own samples. counted: (R, S)."""
+    if not group.active:
+        return None
+    n_valid = group.sum([float(counted.sum())], device)[0]
+    return torch.tensor(max(n_valid, 1.0) / group.world, device=device)
 
 
 def step_loss(

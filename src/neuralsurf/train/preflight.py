@@ -11,6 +11,15 @@ from neuralsurf.errors import NeuralsurfError
 from neuralsurf.settings.config import TrainConfig
 
 
+def check_processes(cfg: TrainConfig, world: int) -> None:
+    """Every process renders the same share of a step's rays."""
+    if cfg.rays_per_step % world:
+        raise NeuralsurfError(
+            f"rays_per_step={cfg.rays_per_step} must be a multiple of the number of "
+            f"processes ({world})"
+        )
+
+
 def check_fits(cfg: TrainConfig, scene: Scene) -> None:
     """Settings that depend on the capture."""
     w, h = scene.width // cfg.val_downscale, scene.height // cfg.val_downscale

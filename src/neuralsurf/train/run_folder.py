@@ -3,21 +3,25 @@
 ``config.json`` (every setting) and ``data.json`` (the capture and its fingerprint) at the
 start, ``log.jsonl`` (one JSON object per logged step or event, easy to plot), TensorBoard
 event files in ``tb/``, validation renders in ``val/``. Under torchrun only the main process
-writes: the others get a folder whose writes do nothing.
+writes: the others get a folder whose writes do nothing. :class:`StepLog` turns a step's
+metrics into its row of the log, and keeps the progress bar.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text, problem
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.report import LOG, log_rows
+from neuralsurf.settings.config import TrainConfig
 
 
 def log_row(metrics: dict) -> dict[str, float]:
@@ -103,3 +107,52 @@ class RunFolder:
             self._tb.flush()
             self._tb.close()
             self._tb = None
+
+
+class StepLog:
+    """The steps logged (every ``log_every`` and the first): their row in ``log.jsonl`` and
+    TensorBoard with the speed since the last one, and the progress bar over the schedule."""
+
+    def __init__(self, folder: RunFolder, cfg: TrainConfig, schedule_step: int, show: bool):
+        self.folder, self.cfg = folder, cfg
+        by_time = cfg.budget_minutes is not None
+        self.bar = tqdm(
+            total=cfg.schedule.iterations,
+            initial=schedule_step,
+            disable=not show,
+            dynamic_ncols=True,
+            desc=f"fit (schedule over {cfg.budget_minutes:g} min)" if by_time else "fit",
+        )
+        self.window_t, self.window_steps = time.perf_counter(), 0
+        self.last: dict[str, float] = {}
+
+    def tick(self) -> None:
+        """A step was taken (a skipped one too: it took its time)."""
+        self.window_steps += 1
+
+    def row(self, metrics: dict, step: int, schedule_step: int, elapsed: float) -> dict:
+        """Step ``step``'s row, written, if the step is logged; else ``{}``."""
+        if step % self.cfg.log_every and step != 1:
+            return {}
+        row = log_row(metrics)
+        now = time.perf_counter()
+        row["it_per_s"] = self.window_steps / max(now - self.window_t, 1e-9)
+        row["rays_per_s"] = row["it_per_s"] * self.cfg.rays_per_step
+        self.window_t, self.window_steps = now, 0
+        row["step"] = step
+        row["schedule_step"] = schedule_step
+        row["lr_factor"] = row["lr"] / self.cfg.schedule.lr
+        row["elapsed_s"] = elapsed
+        self.folder.log(row)
+        self.folder.curves(row, step)
+        self.bar.set_postfix(
+            loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.2f}", it_s=f"{row['it_per_s']:.2f}"
+        )
+        self.last = row
+        return row
+
+    def moved(self, schedule_step: int, restarted: bool = False) -> None:
+        """The bar at ``schedule_step`` (``restarted``: after a roll-back)."""
+        if restarted:
+            self.bar.reset(total=self.cfg.schedule.iterations)
+        self.bar.update(schedule_step - self.bar.n)

@@ -11,7 +11,6 @@ torchrun every process renders its share of the step's rays and rank 0 alone wri
 from __future__ import annotations
 
 import random
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -24,7 +23,9 @@ from tqdm import tqdm
 from neuralsurf import distributed
 from neuralsurf.checkpoint import (
     CHECKPOINT,
-    load_checkpoint,
+    Checkpoint,
+    load_weights,
+    read_checkpoint,
     restore_rng,
     rng_state,
     save_checkpoint,
@@ -33,10 +34,9 @@ from neuralsurf.checkpoint import (
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.errors import NeuralsurfError, where
-from neuralsurf.field.model import NeuralSurface
 from neuralsurf.render.occupancy import OccupancyGrid
-from neuralsurf.render.renderer import FieldState, render_rays
-from neuralsurf.settings.config import TrainConfig, check, from_dict, save_json, to_dict
+from neuralsurf.render.renderer import FieldState, RayRenderer
+from neuralsurf.settings.config import TrainConfig, save_json, to_dict
 from neuralsurf.settings.field_state import (
     build_model,
     field_state,
@@ -45,25 +45,14 @@ from neuralsurf.settings.field_state import (
 )
 from neuralsurf.settings.schedules import growth_of, step_values
 from neuralsurf.train import losses
-from neuralsurf.train.faults import FaultPolicy
+from neuralsurf.train.faults import FaultPolicy, non_finite
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
-from neuralsurf.train.preflight import check_fits, check_memory
-from neuralsurf.train.run_folder import RunFolder, log_row
+from neuralsurf.train.preflight import check_fits, check_memory, check_processes
+from neuralsurf.train.run_folder import RunFolder, StepLog
+from neuralsurf.train.stopping import Stopping
 from neuralsurf.train.threads import training_threads
 from neuralsurf.train.validation import held_out_scene, validation_view
 from neuralsurf.train.watch import SurfaceWatch
-
-
-class RayRenderer(torch.nn.Module):
-    """:func:`render_rays` as a module call, so that DistributedDataParallel sees the forward
-    pass whose backward it synchronises."""
-
-    def __init__(self, model: NeuralSurface):
-        super().__init__()
-        self.model = model
-
-    def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor, **kwargs):
-        return render_rays(self.model, rays_o, rays_d, **kwargs)
 
 
 class Trainer:
@@ -76,39 +65,33 @@ class Trainer:
     def resume(cls, run_dir: Path) -> Trainer:
         """The run in ``run_dir`` where its checkpoint left it: its own settings and
         capture, the optimiser, the schedules, the random state."""
-        state = load_checkpoint(run_dir / CHECKPOINT)
-        cfg = check(from_dict(TrainConfig, state["config"]))
-        return cls(cfg, DataSpec(**state["data"]), run_dir, _state=state)
+        ck = read_checkpoint(run_dir / CHECKPOINT)
+        return cls(ck.cfg, ck.data, run_dir, _resume=ck)
 
-    def __init__(self, cfg: TrainConfig, data: DataSpec, run_dir: Path, *, _state=None):
+    def __init__(
+        self, cfg: TrainConfig, data: DataSpec, run_dir: Path, *, _resume: Checkpoint | None = None
+    ):
         self.run_dir = run_dir
         ckpt_path = run_dir / CHECKPOINT
-        state = _state
-        if state is None and ckpt_path.exists() and trained_steps(ckpt_path) > 0:
+        if _resume is None and ckpt_path.exists() and trained_steps(ckpt_path) > 0:
             raise NeuralsurfError(
                 f"{where(run_dir)} already holds a run: pass --resume to continue it, "
                 "or choose another --output"
             )
         self.cfg, self.data = cfg, data
         self.group = distributed.from_env(cfg.device)
-        if cfg.rays_per_step % self.group.world:
-            raise NeuralsurfError(
-                f"rays_per_step={cfg.rays_per_step} must be a multiple of the number of "
-                f"processes ({self.group.world})"
-            )
+        check_processes(cfg, self.group.world)
         self.device = pick_device(cfg.device, self.group.local_rank)
         self.thread_share = training_threads(cfg.threads, self.device, self.group.local_world)
-        self._seed(cfg.seed)
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         self.val_scene = held_out_scene(data, cfg.downscale, self.group.main)
         check_fits(cfg, self.val_scene or self.scene)
         self.fingerprint = fingerprint(self.scene)
-        if state is not None and state.get("fingerprint") not in (None, self.fingerprint):
-            raise NeuralsurfError(
-                f"the capture at {where(data.path)} is not the one run {where(run_dir)} was "
-                "trained on (its images, sizes or cameras differ): restore it, or start a new "
-                "run"
-            )
+        if _resume is not None:
+            _resume.check_capture(self.fingerprint, run_dir)
         self.background = use_background(cfg, self.scene)
         check_memory(cfg, self.device)
         self.model = build_model(cfg, len(self.scene), self.background).to(self.device)
@@ -133,84 +116,60 @@ class Trainer:
         self.elapsed = 0.0
         self.faults = FaultPolicy(cfg.fault_patience, cfg.fault_lr_factor, cfg.fault_max_rollbacks)
         self.folder = RunFolder(run_dir, self.group.main)
-        if state is not None:
-            self._restore(state)
-        self.renderer: torch.nn.Module = RayRenderer(self.model)
-        if self.group.active:
-            self.renderer = torch.nn.parallel.DistributedDataParallel(
-                self.renderer,
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-            )
-        self._stop_signal: int | None = None
+        self.stopping = Stopping(self.group, self.device)
+        if _resume is not None:  # everything of the checkpoint, for an exact resume
+            self._load_weights(_resume)
+            self.elapsed = _resume.elapsed
+            self.faults.restore(_resume.faults)
+            restore_rng(_resume.rng, self.generator)
+        self.renderer = self.group.parallel(RayRenderer(self.model), self.device)
 
     @property
-    def lr_scale(self) -> float:
-        """Learning-rate factor of the fault roll-backs so far."""
-        return self.faults.lr_scale
-
-    @property
-    def rollbacks(self) -> int:
-        return self.faults.rollbacks
+    def signalled(self) -> bool:
+        """Whether a signal (Ctrl-C, SIGTERM) asked training to stop."""
+        return self.stopping.signalled
 
     # -- state -----------------------------------------------------------------------------
-    @staticmethod
-    def _seed(seed: int) -> None:
-        random.seed(seed)
-        np.random.seed(seed)
-        torch.manual_seed(seed)
+    def checkpoint(self) -> Checkpoint:
+        """The run as it is now, all an exact resume needs."""
+        return Checkpoint(
+            cfg=self.cfg,
+            data=self.data,
+            model=self.model.state_dict(),
+            step=self.step,
+            n_images=len(self.scene),
+            background=self.background,
+            background_color=self.scene.background,
+            to_world=self.scene.to_world.numpy(),
+            schedule_step=self.schedule_step(),
+            fingerprint=self.fingerprint,
+            optimizer=self.optimizer.state_dict(),
+            elapsed=self.elapsed,
+            faults=self.faults.state(),
+            world=self.group.world,
+            occupancy=None if self.occupancy is None else self.occupancy.occupied.cpu(),
+            rng=rng_state(self.generator),
+        )
 
-    def state_dict(self) -> dict:
-        return {
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "step": self.step,
-            "schedule_step": self.schedule_step(),
-            "elapsed": self.elapsed,
-            **self.faults.state(),
-            "world": self.group.world,
-            "config": to_dict(self.cfg),
-            "data": to_dict(self.data),
-            "fingerprint": self.fingerprint,
-            "scene": {
-                "n_images": len(self.scene),
-                "background": self.background,
-                "background_color": self.scene.background,
-                "to_world": self.scene.to_world.tolist(),
-            },
-            "occupancy": None if self.occupancy is None else self.occupancy.occupied.cpu(),
-            "rng": rng_state(self.generator),
-        }
-
-    def _load_weights(self, state: dict) -> None:
+    def _load_weights(self, ck: Checkpoint) -> None:
         """Parameters, optimiser state, step and occupancy grid of a checkpoint."""
-        try:
-            self.model.load_state_dict(state["model"])
-            self.optimizer.load_state_dict(state["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise NeuralsurfError(
-                f"checkpoint {where(self.run_dir / CHECKPOINT)} does not match its config: {exc}"
-            ) from None
+        load_weights(self.run_dir / CHECKPOINT, self.model, ck.model)
+        load_weights(self.run_dir / CHECKPOINT, self.optimizer, ck.optimizer)
         use_implementation(self.optimizer, self._adam_impl)
-        self.step = int(state["step"])
-        if self.occupancy is not None and state.get("occupancy") is not None:
-            self.occupancy.occupied = state["occupancy"].to(self.device)
+        self.step = ck.step
+        if self.occupancy is not None and ck.occupancy is not None:
+            self.occupancy.occupied = ck.occupancy.to(self.device)
 
-    def _restore(self, state: dict) -> None:
-        """Everything of a checkpoint, for an exact resume."""
-        self._load_weights(state)
-        self.elapsed = float(state["elapsed"])
-        self.faults.restore(state)
-        restore_rng(state["rng"], self.generator)
-
-    def save(self) -> None:
+    def save(self, path: Path | None = None) -> None:
+        """The checkpoint (or a snapshot at ``path``), by the main process."""
         if self.group.main:
-            save_checkpoint(self.run_dir / CHECKPOINT, self.state_dict())
+            save_checkpoint(path or self.run_dir / CHECKPOINT, self.checkpoint().pack())
 
     def roll_back(self) -> int:
         """Return to the last checkpoint (for :class:`FaultPolicy`), and to its step; the
         batch generator goes on, so the steps are redone on fresh rays."""
         self.group.barrier()  # rank 0 has finished any checkpoint it was writing
-        self._load_weights(load_checkpoint(self.run_dir / CHECKPOINT))
+        self._load_weights(read_checkpoint(self.run_dir / CHECKPOINT))
         return self.step
 
     # -- one step --------------------------------------------------------------------------
@@ -239,7 +198,7 @@ class Trainer:
         if self.thread_share is not None:
             self.thread_share.tick()
         values = step_values(cfg.schedule, self.schedule_step(), self.resolutions, self.growth)
-        lr = cfg.schedule.lr * values.lr_factor * self.lr_scale
+        lr = cfg.schedule.lr * values.lr_factor * self.faults.lr_scale
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         state = field_state(self.model, cfg, values)
@@ -271,13 +230,8 @@ class Trainer:
             ray_keys=keys.to(self.device),
             explore=cfg.sampling.occupancy_explore,
         )
-        # Per-sample means are over the samples of all processes: DDP averages the
-        # processes' gradients, so each divides its sum by (all samples / processes).
-        per_process = None  # one process: each loss counts its own samples
         counted = out.valid if out.sample_weight is None else out.sample_weight
-        if self.group.active:
-            n_valid = self.group.sum([float(counted.sum())], self.device)[0]
-            per_process = torch.tensor(max(n_valid, 1.0) / self.group.world, device=self.device)
+        per_process = losses.per_process_count(counted, self.group, self.device)
         mask = None
         if cfg.schedule.mask_weight > 0 and self.masks is not None:
             mask = self.masks[idx_d, rows_d, cols_d]
@@ -286,7 +240,7 @@ class Trainer:
         )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        fault = self._non_finite(loss)
+        fault = non_finite(loss, self.model.parameters(), self.group, self.device)
         if fault:
             self.optimizer.zero_grad(set_to_none=True)
         else:
@@ -309,18 +263,7 @@ class Trainer:
             "threads": float(torch.get_num_threads()),
         }
 
-    def _non_finite(self, loss: torch.Tensor) -> bool:
-        """Whether the loss or any gradient is NaN/inf, on any process."""
-        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
-        norms = torch._foreach_norm(grads) if grads else []
-        bad = not bool(torch.isfinite(torch.stack([loss.detach(), *norms])).all())
-        return self.group.sum([float(bad)], self.device)[0] > 0
-
     # -- validation ------------------------------------------------------------------------
-    def _sdf_now(self) -> Callable[[torch.Tensor], torch.Tensor]:
-        mask = self.current_state().level_mask
-        return lambda x: self.model.sdf.sdf(x, mask)
-
     def schedule_step(self) -> int:
         """The step of ``schedule.iterations`` the schedules are at: this step, or for a
         time-budget run the same fraction of the schedule as of the budget."""
@@ -349,31 +292,6 @@ class Trainer:
         return {"val_psnr": psnr}
 
     # -- the loop --------------------------------------------------------------------------
-    def _on_signal(self, signum, _frame) -> None:
-        self._stop_signal = signum
-
-    @property
-    def signalled(self) -> bool:
-        """Whether a signal (Ctrl-C, SIGTERM) asked training to stop."""
-        return self._stop_signal is not None
-
-    def _stop_reason(self, budget: float | None, by_time: bool) -> str | None:
-        """Why training stops before this step, if it does: every process stops at the
-        same step, whichever saw the reason."""
-        signalled = self._stop_signal is not None
-        over = budget is not None and self.elapsed >= budget
-        stop = self.group.sum([float(signalled), float(over)], self.device)
-        if stop[0] > 0:
-            name = signal.Signals(self._stop_signal).name if signalled else "a signal"
-            self._stop_signal = self._stop_signal or signal.SIGTERM
-            return f"stopped by {name}"
-        if stop[1] > 0:
-            reason = f"time budget of {budget / 60.0:g} min reached"
-            if by_time:
-                reason += f" with the whole schedule done ({self.step} steps)"
-            return reason
-        return None
-
     def _periodic_writes(self) -> None:
         """Checkpoint and validation (their time counts as training), and the snapshots due."""
         cfg, main = self.cfg, self.group.main
@@ -385,8 +303,16 @@ class Trainer:
         self.elapsed += time.perf_counter() - t0
         for m in cfg.snapshot_minutes:
             path = self.folder.snapshot(m)
-            if main and self.elapsed >= m * 60 and not path.exists():
-                save_checkpoint(path, self.state_dict())
+            if self.elapsed >= m * 60 and not path.exists():
+                self.save(path)
+
+    def _watch(self, watch: SurfaceWatch) -> None:
+        """A warning when the surface has vanished or stopped moving (main process)."""
+        mask = self.current_state().level_mask
+        warning = watch.check(self.step, lambda x: self.model.sdf.sdf(x, mask), self.device)
+        if warning:
+            self.folder.log({"step": self.step, "warning": warning})
+            tqdm.write(f"warning: {warning}", file=sys.stderr)
 
     def fit(
         self,
@@ -402,8 +328,7 @@ class Trainer:
         them does not count towards the budget.
         """
         cfg, main = self.cfg, self.group.main
-        folder = self.folder
-        folder.open(
+        self.folder.open(
             save_json(cfg), {**to_dict(self.data), "fingerprint": self.fingerprint}, self.step
         )
         if main and not (self.run_dir / CHECKPOINT).exists():
@@ -414,85 +339,51 @@ class Trainer:
                 f"{cfg.rays_per_step} rays per step in all, "
                 f"{cfg.rays_per_step // self.group.world} per process"
             )
-        old_handlers = {
-            s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)
-        }
-        budget = None if minutes is None else minutes * 60.0
         by_time = cfg.budget_minutes is not None
+        budget = None if minutes is None else minutes * 60.0
         if by_time:
             budget = cfg.budget_minutes * 60.0
-        bar = tqdm(
-            total=cfg.schedule.iterations,
-            initial=self.schedule_step(),
-            disable=not (progress and main),
-            dynamic_ncols=True,
-            desc=f"fit (schedule over {cfg.budget_minutes:g} min)" if by_time else "fit",
-        )
-
+        steps = StepLog(self.folder, cfg, self.schedule_step(), progress and main)
         watch = SurfaceWatch(still_after=max(500, cfg.schedule.iterations // 5))
         reason = "completed"
         finished = False
-        last = {}
-        window_t, window_steps = time.perf_counter(), 0
         try:
-            while by_time or self.step < cfg.schedule.iterations:
-                stop = self._stop_reason(budget, by_time)
-                if stop is not None:
-                    reason = stop
-                    break
-                t0 = time.perf_counter()
-                metrics = self.train_step()
-                self.step += 1
-                self.elapsed += time.perf_counter() - t0
-                window_steps += 1
-                stepped = self.step
-                if self.faults.after_step(
-                    self.step, bool(metrics.pop("fault")), self.roll_back, folder.log, main
-                ):
-                    if self.step < stepped:  # rolled back to the last checkpoint
-                        bar.reset(total=cfg.schedule.iterations)
-                    bar.update(self.schedule_step() - bar.n)
-                    continue
-                if main:
-                    warning = watch.check(self.step, self._sdf_now(), self.device)
-                    if warning:
-                        folder.log({"step": self.step, "warning": warning})
-                        tqdm.write(f"warning: {warning}", file=sys.stderr)
-                if self.step % cfg.log_every == 0 or self.step == 1:
-                    metrics = log_row(metrics)
-                    now = time.perf_counter()
-                    metrics["it_per_s"] = window_steps / max(now - window_t, 1e-9)
-                    metrics["rays_per_s"] = metrics["it_per_s"] * cfg.rays_per_step
-                    window_t, window_steps = now, 0
-                    metrics["step"] = self.step
-                    metrics["schedule_step"] = self.schedule_step()
-                    metrics["lr_factor"] = metrics["lr"] / cfg.schedule.lr
-                    metrics["elapsed_s"] = self.elapsed
-                    folder.log(metrics)
-                    folder.curves(metrics, self.step)
-                    bar.set_postfix(
-                        loss=f"{metrics['loss']:.4f}",
-                        psnr=f"{metrics['psnr']:.2f}",
-                        it_s=f"{metrics['it_per_s']:.2f}",
-                    )
-                    last = metrics
-                if main:
-                    for hook in between_steps:
-                        hook(self, metrics if "step" in metrics else {})
-                self._periodic_writes()
-                bar.update(self.schedule_step() - bar.n)
+            with self.stopping.catching_signals():
+                while by_time or self.step < cfg.schedule.iterations:
+                    stop = self.stopping.reason(self.elapsed, budget, by_time, self.step)
+                    if stop is not None:
+                        reason = stop
+                        break
+                    t0 = time.perf_counter()
+                    metrics = self.train_step()
+                    self.step += 1
+                    self.elapsed += time.perf_counter() - t0
+                    steps.tick()
+                    stepped = self.step
+                    fault = bool(metrics.pop("fault"))
+                    if self.faults.after_step(
+                        self.step, fault, self.roll_back, self.folder.log, main
+                    ):
+                        steps.moved(self.schedule_step(), restarted=self.step < stepped)
+                        continue
+                    if main:
+                        self._watch(watch)
+                    row = steps.row(metrics, self.step, self.schedule_step(), self.elapsed)
+                    if main:
+                        for hook in between_steps:
+                            hook(self, row)
+                    self._periodic_writes()
+                    steps.moved(self.schedule_step())
             finished = True
         finally:
-            bar.close()
-            for s, h in old_handlers.items():
-                signal.signal(s, h)
+            steps.bar.close()
             if finished:  # never overwrite a good checkpoint with a failed step's state
                 self.save()
-            folder.close()
+            self.folder.close()
         return {
             "reason": reason,
             "step": self.step,
             "elapsed_s": self.elapsed,
-            "last": last,
-            "interrupted": self._stop_signal is not None,
+            "last": steps.last,
+            "interrupted": self.stopping.signalled,
         }
