@@ -23,11 +23,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from align import align_centres, capture_centres, model_centres
 
 from neuralsurf.data import neus, transforms
 from neuralsurf.data.normalize import normalize
 from neuralsurf.process import ProcessOptions, process
-from neuralsurf.process.align import align_centres, capture_centres, model_centres
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

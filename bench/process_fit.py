@@ -31,6 +31,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+from align import (
+    Similarity,
+    align_centres,
+    capture_centres,
+    model_centres,
+    umeyama,
+)
 from PIL import Image
 from scipy.spatial import cKDTree
 
@@ -40,13 +47,6 @@ from neuralsurf.eval.cull import scene_filter
 from neuralsurf.eval.metrics import sample_surface, surface_distances
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_mesh
-from neuralsurf.process.align import (
-    Similarity,
-    align_centres,
-    capture_centres,
-    model_centres,
-    umeyama,
-)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan24"
 

@@ -12,6 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from align import (
+    Similarity,
+    align_centres,
+    capture_centres,
+    centre_errors,
+    model_centres,
+    umeyama,
+)
 from builders import look_at
 from PIL import Image
 from tiny import TINY_SET
@@ -22,14 +30,6 @@ from neuralsurf.data.capture import Normalization
 from neuralsurf.data.load import load_scene
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.process import ProcessOptions, process
-from neuralsurf.process.align import (
-    Similarity,
-    align_centres,
-    capture_centres,
-    centre_errors,
-    model_centres,
-    umeyama,
-)
 from neuralsurf.process.frames import frame_selector, read_folder, read_video
 from neuralsurf.process.pipeline import MARKER, check_output, match_masks
 from neuralsurf.process.preview import outline_points, write_preview

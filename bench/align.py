@@ -1,4 +1,5 @@
-"""How far SfM cameras are from known ones, after the best similarity between the two frames.
+"""How far SfM cameras are from known ones, after the best similarity between the two frames
+(for the benches and the tests of `neuralsurf process`).
 
 SfM recovers cameras up to a similarity (scale, rotation, translation); :func:`umeyama` finds the
 one that best maps the SfM camera centres onto reference centres in the least-squares sense
