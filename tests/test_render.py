@@ -10,7 +10,6 @@ from neuralsurf.field.model import ModelConfig, NeuralSurface
 from neuralsurf.render.image import render_view
 from neuralsurf.render.neus import (
     neus_alpha,
-    neus_alpha_from_ends,
     sample_pdf,
     sphere_intersection,
     upsample_alpha,
@@ -18,6 +17,14 @@ from neuralsurf.render.neus import (
 )
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+
+
+def alpha_from_ends(sdf_ends: torch.Tensor, inv_s: float) -> torch.Tensor:
+    """NeuS alpha of sections whose end SDF values are known exactly, with the renderer's 1e-5
+    stabiliser. sdf_ends: (R, S+1) -> (R, S)."""
+    prev_cdf = torch.sigmoid(sdf_ends[:, :-1] * inv_s)
+    next_cdf = torch.sigmoid(sdf_ends[:, 1:] * inv_s)
+    return ((prev_cdf - next_cdf + 1e-5) / (prev_cdf + 1e-5)).clamp(0.0, 1.0)
 
 
 def plane_sections(t0: float, n: int, t_max: float = 1.0):
@@ -40,7 +47,7 @@ def test_plane_alpha_matches_the_closed_form():
     closed = (phi_in - phi_out) / phi_in
     # The 1e-5 stabiliser shifts alpha by at most 1e-5 / Phi(f_in) (Phi >= 0.047 here).
     torch.testing.assert_close(alpha, closed, rtol=0, atol=3e-4)
-    torch.testing.assert_close(alpha, neus_alpha_from_ends(t0 - edges, inv_s), rtol=0, atol=1e-12)
+    torch.testing.assert_close(alpha, alpha_from_ends(t0 - edges, inv_s), rtol=0, atol=1e-12)
     assert torch.all(alpha >= 0) and torch.all(alpha <= 1)
 
 
@@ -108,7 +115,7 @@ def test_upsample_alpha_on_a_plane_and_a_receding_surface():
     z = torch.linspace(0.0, 1.0, 33)[None]
     t0, inv_s = 0.41, 64.0
     torch.testing.assert_close(
-        upsample_alpha(z, t0 - z, inv_s), neus_alpha_from_ends(t0 - z, inv_s), atol=1e-6, rtol=0
+        upsample_alpha(z, t0 - z, inv_s), alpha_from_ends(t0 - z, inv_s), atol=1e-6, rtol=0
     )
     # Outside and moving away from a surface (SDF growing): the slope is clamped to 0, so the
     # sampler sees nothing there.

@@ -515,11 +515,17 @@ def test_bad_user_radius_is_rejected(write_transforms, radius):
         load_scene(write_transforms(make_rig(n=3)), center=(0, 0, 0), radius=radius)
 
 
+def normalized_to_world(scene, points: torch.Tensor) -> torch.Tensor:
+    """Normalised points (P, 3) in the input's world coordinates, by ``scene.to_world``."""
+    m = scene.to_world.to(points.dtype)
+    return points @ m[:3, :3].T + m[:3, 3]
+
+
 def test_to_world_round_trip(write_transforms):
     rig = make_rig(n=6, target=(0.3, -0.2, 0.5))
     scene = load_scene(write_transforms(rig), split="all", center=(0.3, -0.2, 0.5), radius=1.7)
     world = torch.from_numpy(POINTS * 3)
-    back = scene.normalized_to_world(scene.world_to_normalized(world))
+    back = normalized_to_world(scene, scene.world_to_normalized(world))
     torch.testing.assert_close(back, world, atol=1e-6, rtol=0)
     # Normalised points are world points shifted and scaled by the sphere.
     torch.testing.assert_close(
@@ -529,7 +535,7 @@ def test_to_world_round_trip(write_transforms):
         rtol=0,
     )
     # to_world takes the normalised cameras back to the world cameras.
-    cams = scene.normalized_to_world(scene.c2w[:, :3, 3].double())
+    cams = normalized_to_world(scene, scene.c2w[:, :3, 3].double())
     np.testing.assert_allclose(cams.numpy(), rig.c2w[:, :3, 3], atol=1e-5)
-    origin = scene.normalized_to_world(torch.zeros(1, 3, dtype=torch.double))
+    origin = normalized_to_world(scene, torch.zeros(1, 3, dtype=torch.double))
     np.testing.assert_allclose(origin[0].numpy(), [0.3, -0.2, 0.5], atol=1e-6)

@@ -120,11 +120,6 @@ class Scene:
         inv = torch.linalg.inv(self.to_world.double())
         return (points.double() @ inv[:3, :3].T + inv[:3, 3]).to(points.dtype)
 
-    def normalized_to_world(self, points: torch.Tensor) -> torch.Tensor:
-        """Map normalised points (P, 3) back to the input's world coordinates."""
-        m = self.to_world.to(points.dtype)
-        return points @ m[:3, :3].T + m[:3, 3]
-
 
 def select_split(capture: Capture, split: Split, holdout_every: int) -> tuple[list[int], str]:
     """Indices of the frames in ``split`` and a description of the rule used."""

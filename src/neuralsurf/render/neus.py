@@ -61,13 +61,6 @@ def neus_alpha(
     return ((prev_cdf - next_cdf + 1e-5) / (prev_cdf + 1e-5)).clamp(0.0, 1.0)
 
 
-def neus_alpha_from_ends(sdf_ends: torch.Tensor, inv_s: float) -> torch.Tensor:
-    """Alpha of sections whose end SDF values are known exactly. sdf_ends: (R, S+1) -> (R, S)."""
-    prev_cdf = torch.sigmoid(sdf_ends[:, :-1] * inv_s)
-    next_cdf = torch.sigmoid(sdf_ends[:, 1:] * inv_s)
-    return ((prev_cdf - next_cdf + 1e-5) / (prev_cdf + 1e-5)).clamp(0.0, 1.0)
-
-
 def weights_from_alpha(alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Weights and transmittance. alpha: (R, S) -> w (R, S), T (R, S+1) with T[:, 0] = 1."""
     # No epsilon inside the product (official NeuS adds 1e-7): it makes transmittance grow
