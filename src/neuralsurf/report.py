@@ -35,18 +35,6 @@ def log_rows(path: Path) -> list[dict]:
     return rows
 
 
-def read_log(run_dir: Path) -> tuple[list[dict], list[dict]]:
-    """Training rows and validation rows of ``log.jsonl`` (fault, roll-back and warning rows
-    are events, not points of a curve)."""
-    rows = log_rows(run_dir / LOG)
-    return [r for r in rows if "loss" in r], [r for r in rows if "val_psnr" in r]
-
-
-def read_warnings(run_dir: Path) -> list[str]:
-    """The warnings training logged (``{"step", "warning"}`` rows of ``log.jsonl``)."""
-    return [str(r["warning"]) for r in log_rows(run_dir / LOG) if "warning" in r]
-
-
 def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
     if not train:
         return False
@@ -106,7 +94,9 @@ def mesh_stats(path: Path) -> dict | None:
 def write_report(run_dir: Path) -> Path:
     """(Re)write the report of a run folder; returns the path of ``report.md``."""
     run_dir = Path(run_dir)
-    train, val = read_log(run_dir)
+    rows = log_rows(run_dir / LOG)
+    # Training and validation rows; fault, roll-back and warning rows are events, not points.
+    train, val = [r for r in rows if "loss" in r], [r for r in rows if "val_psnr" in r]
     cfg = (
         json.loads((run_dir / "config.json").read_text())
         if (run_dir / "config.json").is_file()
@@ -162,7 +152,7 @@ def write_report(run_dir: Path) -> Path:
             f"- final batch loss {last['loss']:.4f}, PSNR {last.get('psnr', float('nan')):.2f} "
             f"dB, sharpness inv_s {last.get('inv_s', float('nan')):.0f}",
         ]
-    lines += [f"- **warning**: {w}" for w in read_warnings(run_dir)]
+    lines += [f"- **warning**: {r['warning']}" for r in rows if "warning" in r]
     if val:
         lines.append(f"- held-out view PSNR {val[-1]['val_psnr']:.2f} dB at step {val[-1]['step']}")
     lines.append("")

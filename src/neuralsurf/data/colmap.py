@@ -124,14 +124,8 @@ class ColmapModel:
 
 def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a quaternion (w, x, y, z); the quaternion is normalised first."""
-    w, x, y, z = np.asarray(qvec, np.float64) / np.linalg.norm(qvec)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    w, x, y, z = np.asarray(qvec, np.float64)
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
 def rotmat_to_qvec(r: np.ndarray) -> np.ndarray:

@@ -29,7 +29,8 @@ class DataSpec:
         if not self.path.startswith("synthetic:") and self.path:
             self.path = str(Path(self.path).expanduser().absolute())
 
-    def load(self, split: str, downscale: int) -> Scene:
+    def load(self, split: str, downscale: int, streaming: bool = False) -> Scene:
+        """The capture's ``split`` (``streaming``: images read when asked for)."""
         return load_scene(
             self.path,
             split=split,
@@ -38,6 +39,7 @@ class DataSpec:
             holdout_every=self.holdout_every,
             center=self.center,
             radius=self.radius,
+            streaming=streaming,
         )
 
 

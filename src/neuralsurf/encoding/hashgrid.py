@@ -54,9 +54,7 @@ class HashGridConfig:
 
 def level_resolutions(cfg: HashGridConfig) -> list[int]:
     """Grid resolution of every level, coarse to fine."""
-    if cfg.levels == 1:
-        return [cfg.min_res]
-    growth = math.exp((math.log(cfg.max_res) - math.log(cfg.min_res)) / (cfg.levels - 1))
+    growth = growth_factor(cfg)
     # The epsilon keeps the finest level at max_res despite rounding (511.99999 -> 512).
     return [int(math.floor(cfg.min_res * growth**lvl + 1e-6)) for lvl in range(cfg.levels)]
 

@@ -51,25 +51,9 @@ def radiance_fn(run: Run) -> RadianceFn:
     return radiance
 
 
-def _scene(run: Run, split: str):
-    from neuralsurf.data.load import load_scene
-
-    d = run.data
-    return load_scene(
-        d.path,
-        split=split,
-        downscale=run.cfg.downscale,
-        format=d.format,
-        holdout_every=d.holdout_every,
-        center=d.center,
-        radius=d.radius,
-        streaming=True,
-    )
-
-
 def training_cameras(run: Run) -> Cameras:
     """The cameras the run was trained on, in its normalised frame (images are not read)."""
-    scene = _scene(run, "train")
+    scene = run.data.load("train", run.cfg.downscale, streaming=True)
     return Cameras(scene.K.double().numpy(), scene.c2w.double().numpy(), scene.width, scene.height)
 
 
@@ -139,9 +123,9 @@ def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
     """A PNG of the first held-out photo (a training photo when there are none) beside the
     textured mesh (world coordinates) drawn from that photo's camera."""
     try:
-        scene = _scene(run, "test")
+        scene = run.data.load("test", run.cfg.downscale, streaming=True)
     except NeuralsurfError:
-        scene = _scene(run, "train")
+        scene = run.data.load("train", run.cfg.downscale, streaming=True)
     cams = Cameras(
         scene.K[:1].double().numpy(), scene.c2w[:1].double().numpy(), scene.width, scene.height
     )

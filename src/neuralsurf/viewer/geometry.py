@@ -16,6 +16,7 @@ import torch
 # viser's cameras take (w, x, y, z) quaternions, COLMAP's convention too.
 from neuralsurf.data.colmap import qvec_to_rotmat as matrix_from_quat  # noqa: F401
 from neuralsurf.data.colmap import rotmat_to_qvec as quat_from_matrix  # noqa: F401
+from neuralsurf.render.image import to_uint8
 
 
 @dataclass(frozen=True)
@@ -127,8 +128,4 @@ def thumbnail(image: torch.Tensor, max_side: int = 96) -> np.ndarray:
     f = max(1, int(np.ceil(max(h, w) / max_side)))
     if f > 1:
         img = torch.nn.functional.avg_pool2d(img, f, ceil_mode=True)
-    return (img[0].permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
-
-
-def to_uint8(img: torch.Tensor) -> np.ndarray:
-    return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+    return to_uint8(img[0].permute(1, 2, 0))

@@ -14,10 +14,10 @@ import torch
 
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.mesh import Mesh, crop_to_sphere, extract_mesh, transform
-from neuralsurf.render.image import normal_to_image, render_view
+from neuralsurf.render.image import normal_to_image, render_view, to_uint8
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig
-from neuralsurf.viewer.geometry import Similarity, strip_intrinsics, to_uint8, z_depth
+from neuralsurf.viewer.geometry import Similarity, strip_intrinsics, z_depth
 
 Mode = Literal["rgb", "normals", "depth"]
 
