@@ -7,8 +7,8 @@ the encoding is needed.
 - ``central6``: taps ``x ± eps e_k``; ``g_k = (f(x+eps e_k) - f(x-eps e_k)) / 2 eps`` and
   ``lap = sum_k (f(x+eps e_k) + f(x-eps e_k) - 2 f(x)) / eps^2``. Both O(eps^2).
 - ``tetra4``: taps ``x + h v_i`` with ``v_i`` the tetrahedron (1,-1,-1), (-1,-1,1), (-1,1,-1),
-  (1,1,1) and ``h = eps / sqrt(3)`` (taps at distance eps, like ``central6``; the official code
-  uses ``h = eps``). Since ``sum_i v_i v_i^T = 4 I``: ``g = sum_i v_i f_i / 4h`` and
+  (1,1,1) and ``h = eps / sqrt(3)`` (taps at distance eps, like ``central6``, as in the
+  official code's 4-tap mode). Since ``sum_i v_i v_i^T = 4 I``: ``g = sum_i v_i f_i / 4h`` and
   ``lap = (sum_i f_i - 4 f(x)) / (2 h^2)``, reusing the centre value. The tetrahedron's third
   moment is not zero, so both are only O(eps) accurate where the SDF has mixed second (or
   third) derivatives: cheaper (5 evaluations instead of 7), not more accurate.
