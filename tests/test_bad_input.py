@@ -325,17 +325,17 @@ def test_info_on_a_train_only_capture(tmp_path, capsys):
 
 
 def test_info_survives_a_degenerate_sphere(tmp_path, capsys):
-    """Principal point a hair from the border: the axes' meeting point is on the frustum edge,
-    so the estimated sphere has radius ~1e-301 and the normalised cameras overflow float32."""
+    """Principal point a hair from the border: the axes' meeting point is on the frustum edge
+    (a sphere of radius ~1e-301 would overflow the normalised cameras), so no camera sees it
+    and the sphere falls back to half the nearest camera's distance."""
     data = {"camera_angle_x": 0.9, "cx": 1e-300, "frames": frames(1)}
     root = transforms(tmp_path / "case", data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         rc = main(["info", str(root)])
     out, err = capsys.readouterr()
-    assert rc in (0, 2)
-    if rc == 2:
-        assert len(err.strip().splitlines()) == 1 and err.startswith("neuralsurf: ")
+    assert rc == 0, err
+    assert "no camera sees the axes' meeting point" in out and "radius 2 (world units)" in out
 
 
 # --- errors found only when the pixels are read (info loads with check_images=False) --------

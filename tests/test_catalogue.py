@@ -33,6 +33,7 @@ from builders import (
 )
 from PIL import Image
 
+from neuralsurf.cli import COMMANDS
 from neuralsurf.mesh import save_mesh
 
 RIG = make_rig(n=4)
@@ -180,6 +181,10 @@ def more_levels(state: dict) -> None:
 
 def unknown_setting(state: dict) -> None:
     state["config"]["model"]["sdf"]["grid"]["wavelets"] = True
+
+
+def negative_fault_factor(state: dict) -> None:
+    state["config"]["fault_lr_factor"] = -3.0
 
 
 def moved_capture(state: dict) -> None:
@@ -467,6 +472,16 @@ CASES: dict[str, Case] = {
         lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "sampling.occupancy_explore=2"),
         ("sampling.occupancy_explore", "got 2"),
     ),
+    "fit: --resume of a checkpoint with a setting out of its range": Case(
+        lambda tmp, run: [
+            "fit",
+            "--resume",
+            "-o",
+            str(edit_checkpoint(tmp, run, negative_fault_factor)),
+            "--quiet",
+        ],
+        ("checkpoint.pt", "fault_lr_factor", "got -3"),
+    ),
     "fit: --resume with --preset": Case(
         lambda tmp, run: ["fit", "--resume", "-o", str(copy_run(tmp, run)), "--preset", "ng"],
         ("--resume", "--preset"),
@@ -514,6 +529,10 @@ CASES: dict[str, Case] = {
     "mesh: checkpoint with an unknown setting": Case(
         with_run(lambda tmp, run: edit_checkpoint(tmp, run, unknown_setting), "mesh"),
         ("checkpoint.pt", "cannot use", "model.sdf.grid.wavelets"),
+    ),
+    "mesh: checkpoint with a setting out of its range": Case(
+        with_run(lambda tmp, run: edit_checkpoint(tmp, run, negative_fault_factor), "mesh"),
+        ("checkpoint.pt", "fault_lr_factor", "got -3"),
     ),
     "mesh: --checkpoint that is not one": Case(
         not_a_checkpoint, ("other.pt", "not a neuralsurf checkpoint")
@@ -584,10 +603,11 @@ CASES: dict[str, Case] = {
 }
 
 
-def test_the_catalogue_is_large_and_covers_every_command():
-    commands = {name.split(":")[0] for name in CASES}
-    assert {"info", "process", "fit", "mesh", "eval", "render"} <= commands
-    assert len(CASES) >= 25
+def test_every_command_of_the_cli_has_bad_input_cases():
+    """A command added to ``neuralsurf`` gets its cases here (``view``'s are in test_viewer.py:
+    they need a server)."""
+    commands = {module.__name__.rpartition(".")[2] for module in COMMANDS} - {"view"}
+    assert commands <= {name.split(":")[0] for name in CASES}
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -172,3 +172,21 @@ def test_a_finished_run_is_opened_without_the_trainer():
     loaded = imports_after("import neuralsurf.commands.render")
     assert not [m for m in loaded if m.startswith("neuralsurf.train")]
     assert "neuralsurf.run" in loaded
+
+
+def test_test_modules_do_not_import_each_other():
+    """What several test files share lives in ``builders.py`` and ``tiny.py``, not in a test
+    module another one imports (which would run its tests twice and tie the two together)."""
+    folder = Path(__file__).parent
+    tests = {p.stem for p in folder.glob("test_*.py")}
+    bad = []
+    for path in sorted(folder.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            else:
+                continue
+            bad += [f"{path.name} imports {n}" for n in names if n in tests]
+    assert not bad, bad

@@ -9,12 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from builders import make_rig, write_transforms_capture
 from tiny import TINY_SET, tiny_config
 
 from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError
+from neuralsurf.run import open_run
 from neuralsurf.settings.config import (
     TrainConfig,
     apply_overrides,
@@ -217,6 +219,50 @@ def test_a_resumed_run_uses_the_fused_adamw_whatever_its_checkpoint_says(tmp_pat
     resumed.cfg.schedule.iterations = 3  # the config is the checkpoint's
     resumed.fit(progress=False)
     assert read_log(run)[-1]["step"] == 3
+
+
+def test_a_training_step_waits_for_the_device_once(tmp_path, monkeypatch):
+    """A step's metrics stay tensors until a logged step converts them: the one conversion
+    is whether the step was finite (train_step called .item() about 15 times, a GPU sync
+    each)."""
+    trainer = Trainer(tiny_config(2), DataSpec(SCENE), tmp_path / "run")
+    trainer.train_step()
+    conversions = []
+    for name in ("item", "tolist", "__float__", "__int__", "__bool__"):
+        real = getattr(torch.Tensor, name)
+
+        def counted(self, *args, _real=real, _name=name, **kwargs):
+            conversions.append(_name)
+            return _real(self, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+    trainer.step += 1
+    trainer.train_step()
+    monkeypatch.undo()
+    assert conversions == ["__bool__"]
+
+
+def test_an_unreadable_held_out_image_is_said(tmp_path, capsys):
+    """Validation falls back to a training view with a warning that says why (a corrupt test
+    image used to switch it over silently)."""
+    root = write_transforms_capture(
+        tmp_path / "cap", make_rig(n=4), splits={"train": [0, 1, 2], "test": [3]}
+    )
+    image = root / "images" / "003.png"
+    image.write_bytes(image.read_bytes()[:60])  # the header is read for the whole capture
+    trainer = Trainer(tiny_config(1), DataSpec(str(root)), tmp_path / "run")
+    err = capsys.readouterr().err
+    assert trainer.val_scene is None
+    assert "no held-out validation" in err and "003.png" in err, err
+
+
+def test_training_and_opening_a_run_leave_the_process_settings_alone(tmp_path):
+    """Flushing denormals is the ``neuralsurf`` command's choice (``cpu_settings``): a
+    Trainer or open_run in a caller's process used to flush them for good."""
+    subnormal = torch.full((4,), 1e-39)
+    Trainer(tiny_config(1), DataSpec(SCENE), tmp_path / "run").fit(progress=False)
+    open_run(tmp_path / "run", "cpu")
+    assert bool((subnormal * 1.0).ne(0).all())
 
 
 def test_time_budget_stops_cleanly(tmp_path):
