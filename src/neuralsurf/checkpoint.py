@@ -181,10 +181,18 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     return state
 
 
-def trained_steps(path: Path) -> int:
-    """Steps a run folder's checkpoint has trained (0 for a run refused or killed before its
-    first step, which a new ``fit`` may replace)."""
+def refuse_a_trained_run(run_dir: Path) -> None:
+    """A new run must not replace one that has trained; a run refused or killed before its
+    first step (a checkpoint at step 0) may be replaced, one that cannot be read may not."""
+    path = run_dir / CHECKPOINT
+    if not path.exists():
+        return
     try:
-        return int(load_checkpoint(path).get("step", 1))
+        steps = int(load_checkpoint(path).get("step", 1))
     except NeuralsurfError:
-        return 1  # unreadable: never replace what we cannot read
+        steps = 1
+    if steps > 0:
+        raise NeuralsurfError(
+            f"{where(run_dir)} already holds a run: pass --resume to continue it, "
+            "or choose another --output"
+        )

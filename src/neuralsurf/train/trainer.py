@@ -26,14 +26,13 @@ from neuralsurf.checkpoint import (
     Checkpoint,
     load_weights,
     read_checkpoint,
+    refuse_a_trained_run,
     restore_rng,
     rng_state,
     save_checkpoint,
-    trained_steps,
 )
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
-from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, RayRenderer
 from neuralsurf.settings.config import TrainConfig, save_json, to_dict
@@ -72,12 +71,8 @@ class Trainer:
         self, cfg: TrainConfig, data: DataSpec, run_dir: Path, *, _resume: Checkpoint | None = None
     ):
         self.run_dir = run_dir
-        ckpt_path = run_dir / CHECKPOINT
-        if _resume is None and ckpt_path.exists() and trained_steps(ckpt_path) > 0:
-            raise NeuralsurfError(
-                f"{where(run_dir)} already holds a run: pass --resume to continue it, "
-                "or choose another --output"
-            )
+        if _resume is None:
+            refuse_a_trained_run(run_dir)
         self.cfg, self.data = cfg, data
         self.group = distributed.from_env(cfg.device)
         check_processes(cfg, self.group.world)
