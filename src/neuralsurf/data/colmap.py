@@ -106,12 +106,6 @@ class ColmapPoints:
     error: np.ndarray  # (M,) float64 reprojection error in pixels
     tracks: list[np.ndarray]  # M arrays (T, 2) int32 of (image_id, point2d_idx)
 
-    @staticmethod
-    def empty() -> ColmapPoints:
-        return ColmapPoints(
-            np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), []
-        )
-
 
 @dataclass
 class ColmapModel:
@@ -390,8 +384,6 @@ def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> Col
             # COLMAP's invalid id is the largest uint64, which is -1 as an int64.
             point3d_ids=np.array([p.point3D_id for p in points], np.uint64).astype(np.int64),
         )
-    if not reconstruction.num_points3D():
-        return ColmapModel(cameras, images, ColmapPoints.empty())
     ids, xyz, rgb, err, tracks = [], [], [], [], []
     for point_id, point in reconstruction.points3D.items():
         ids.append(point_id)
@@ -402,8 +394,8 @@ def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> Col
         tracks.append(np.array(track, np.int32).reshape(-1, 2))
     points = ColmapPoints(
         np.array(ids, np.int64),
-        np.array(xyz, np.float64),
-        np.array(rgb, np.uint8),
+        np.array(xyz, np.float64).reshape(-1, 3),
+        np.array(rgb, np.uint8).reshape(-1, 3),
         np.array(err, np.float64),
         tracks,
     )

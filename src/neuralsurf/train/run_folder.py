@@ -19,9 +19,10 @@ import torch
 from tqdm import tqdm
 
 from neuralsurf.atomic import atomic_write_bytes, atomic_write_text, problem
+from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.report import LOG, log_rows
-from neuralsurf.settings.config import TrainConfig
+from neuralsurf.settings.config import TrainConfig, save_json, to_dict
 
 
 def log_row(metrics: dict) -> dict[str, float]:
@@ -38,15 +39,16 @@ class RunFolder:
         self._log = None
         self._tb = None
 
-    def open(self, config_json: str, data: dict, step: int) -> None:
+    def open(self, cfg: TrainConfig, data: DataSpec, fingerprint: str, step: int) -> None:
         """Create the folder (or continue one at checkpoint step ``step``: the leftovers of
-        a crash after it are dropped) and write the settings."""
+        a crash after it are dropped) and write the settings and the capture."""
         if not self.main:
             return
         self.path.mkdir(parents=True, exist_ok=True)
         self._clean_leftovers(step)
-        atomic_write_text(self.path / "config.json", config_json)
-        atomic_write_text(self.path / "data.json", json.dumps(data, indent=2))
+        atomic_write_text(self.path / "config.json", save_json(cfg))
+        described = {**to_dict(data), "fingerprint": fingerprint}
+        atomic_write_text(self.path / "data.json", json.dumps(described, indent=2))
         from torch.utils.tensorboard import SummaryWriter
 
         self._tb = SummaryWriter(str(self.path / "tb"), purge_step=step or None)

@@ -35,7 +35,7 @@ from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, RayRenderer
-from neuralsurf.settings.config import TrainConfig, save_json, to_dict
+from neuralsurf.settings.config import TrainConfig
 from neuralsurf.settings.field_state import (
     build_model,
     field_state,
@@ -323,9 +323,7 @@ class Trainer:
         them does not count towards the budget.
         """
         cfg, main = self.cfg, self.group.main
-        self.folder.open(
-            save_json(cfg), {**to_dict(self.data), "fingerprint": self.fingerprint}, self.step
-        )
+        self.folder.open(cfg, self.data, self.fingerprint, self.step)
         if main and not (self.run_dir / CHECKPOINT).exists():
             self.save()  # something to roll back to, and to resume from after a crash
         if self.group.active and main:
