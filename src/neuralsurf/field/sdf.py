@@ -67,9 +67,9 @@ class SDFNetwork(nn.Module):
             for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True))
         )
         self.act = nn.Softplus(beta=cfg.softplus_beta)
-        self._geometric_init(enc_dim)
+        self._geometric_init()
 
-    def _geometric_init(self, enc_dim: int) -> None:
+    def _geometric_init(self) -> None:
         sign = -1.0 if self.cfg.inside_out else 1.0
         with torch.no_grad():
             for i, lin in enumerate(self.linears):

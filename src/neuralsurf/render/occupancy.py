@@ -43,9 +43,6 @@ class OccupancyGrid:
         occ = (vals.abs() < threshold) & (pts.norm(dim=-1) < 1.0 + self.cell * 3**0.5)
         self.occupied = occ.reshape((self.res,) * 3)
 
-    def fraction(self) -> float:
-        return self.occupied.float().mean().item()
-
     @torch.no_grad()
     def intervals(
         self,
