@@ -15,9 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from PIL import Image
 
-from neuralsurf.atomic import atomic_write_bytes
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh.decimate import decimate
 from neuralsurf.mesh.extract import Mesh, crop_to_sphere, extract_mesh, transform
@@ -31,6 +29,7 @@ from neuralsurf.mesh.texture import (
     render_textured,
     vertex_colors,
 )
+from neuralsurf.render.files import save_png
 
 if TYPE_CHECKING:
     from neuralsurf.run import Run
@@ -134,6 +133,5 @@ def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
     drawn = render_textured(local, cams, 0, background)
     photo = scene.image(0).numpy()
     both = np.concatenate([photo, drawn], 1)
-    image = Image.fromarray(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8))
-    atomic_write_bytes(path, lambda f: image.save(f, format="png"))
+    save_png(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8), Path(path))
     return Path(path)

@@ -14,13 +14,14 @@ import math
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
-from neuralsurf.atomic import atomic_write_bytes, atomic_write_text, problem
+from neuralsurf.atomic import atomic_write_text, problem
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError, where
+from neuralsurf.render.files import save_png
+from neuralsurf.render.image import to_uint8
 from neuralsurf.report import LOG, log_rows
 from neuralsurf.settings.config import TrainConfig, save_json, to_dict
 
@@ -88,12 +89,9 @@ class RunFolder:
         """The validation image (H, W, 3) in [0, 1] as ``val/STEP.png`` and in TensorBoard."""
         if not self.main:
             return
-        from PIL import Image
-
         out_dir = self.path / "val"
         out_dir.mkdir(exist_ok=True)
-        pixels = Image.fromarray((row.numpy() * 255).round().astype(np.uint8))
-        atomic_write_bytes(out_dir / f"{step:07d}.png", lambda f: pixels.save(f, "PNG"))
+        save_png(to_uint8(row), out_dir / f"{step:07d}.png")
         if self._tb is not None:
             self._tb.add_image("val/gt_rgb_normal_depth", row.permute(2, 0, 1), step)
             self._tb.add_scalar("val/psnr", psnr, step)
