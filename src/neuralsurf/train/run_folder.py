@@ -156,3 +156,6 @@ class StepLog:
         if restarted:
             self.bar.reset(total=self.cfg.schedule.iterations)
         self.bar.update(schedule_step - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()

@@ -369,7 +369,7 @@ class Trainer:
                     steps.moved(self.schedule_step())
             finished = True
         finally:
-            steps.bar.close()
+            steps.close()
             if finished:  # never overwrite a good checkpoint with a failed step's state
                 self.save()
             self.folder.close()
