@@ -161,12 +161,8 @@ def restore_rng(rng: dict[str, Any], generator: torch.Generator) -> None:
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    try:
-        atomic_write_bytes(path, lambda f: torch.save(state, f))
-    except OSError as exc:
-        raise NeuralsurfError(
-            f"cannot write checkpoint {where(path)}: {exc.strerror or exc}"
-        ) from None
+    """``state`` written atomically (a failed write is one line naming the file)."""
+    atomic_write_bytes(path, lambda f: torch.save(state, f))
 
 
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
