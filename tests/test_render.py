@@ -239,6 +239,18 @@ def test_render_rays_on_a_tiny_model(mode):
     assert all(p.grad is not None for p in model.color.parameters())
 
 
+def test_zero_importance_samples_is_no_importance_sampling():
+    """``importance=0`` with rounds left on renders the coarse samples alone, as
+    ``importance_rounds=0`` does (it divided by zero in the inverse-CDF sampling)."""
+    model = tiny_model()
+    o, d = rays()
+    rounds_off = SamplingConfig(coarse=16, importance_rounds=0, importance=8)
+    none_per_round = SamplingConfig(coarse=16, importance_rounds=2, importance=0)
+    a = render_rays(model, o, d, state(), rounds_off, BG, perturb=False)
+    b = render_rays(model, o, d, state(), none_per_round, BG, perturb=False)
+    torch.testing.assert_close(b.rgb, a.rgb, rtol=0, atol=0)
+
+
 def test_render_without_laplacian_and_with_appearance():
     model = tiny_model(appearance=4)
     o, d = rays()

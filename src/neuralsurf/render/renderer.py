@@ -29,7 +29,7 @@ class SamplingConfig:
     importance_rounds: int = setting(4, 0, 8)
     """Rounds of hierarchical NeuS importance sampling (fixed inv_s = 64 * 2^round)."""
     importance: int = setting(16, 0, 1024)
-    """Samples added per round."""
+    """Samples added per round (0: no importance sampling, whatever ``importance_rounds``)."""
     occupancy_res: int = setting(0, 0, 512)
     """Resolution of the empty-space-skipping occupancy grid (0: off, sample the whole
     sphere as the official code does)."""
@@ -95,7 +95,7 @@ def _sample_depths(
 ) -> torch.Tensor:
     """Stratified (jittered by ``keys``, None: regular) + hierarchical NeuS importance
     sampling. Returns sorted depths (R, S) and the SDF there (no gradient; None without
-    importance rounds)."""
+    importance sampling)."""
     n_rays = rays_o.shape[0]
     t = torch.linspace(0.0, 1.0, cfg.coarse, device=rays_o.device)
     z = near[:, None] + (far - near)[:, None] * t[None]
@@ -103,7 +103,7 @@ def _sample_depths(
         u = keyed_uniform(keys, cfg.coarse, stream=0).to(z)
         z = z + (u - 0.5) * ((far - near) / cfg.coarse)[:, None]
         z = torch.minimum(torch.maximum(z, near[:, None]), far[:, None])
-    if cfg.importance_rounds == 0:
+    if cfg.importance_rounds == 0 or cfg.importance == 0:
         return z, None
     with torch.no_grad():
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
