@@ -106,12 +106,6 @@ class ColmapPoints:
     error: np.ndarray  # (M,) float64 reprojection error in pixels
     tracks: list[np.ndarray]  # M arrays (T, 2) int32 of (image_id, point2d_idx)
 
-    @staticmethod
-    def empty() -> ColmapPoints:
-        return ColmapPoints(
-            np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), []
-        )
-
 
 @dataclass
 class ColmapModel:
@@ -124,14 +118,8 @@ class ColmapModel:
 
 def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a quaternion (w, x, y, z); the quaternion is normalised first."""
-    w, x, y, z = np.asarray(qvec, np.float64) / np.linalg.norm(qvec)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    w, x, y, z = np.asarray(qvec, np.float64)
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
 def rotmat_to_qvec(r: np.ndarray) -> np.ndarray:
@@ -396,8 +384,6 @@ def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> Col
             # COLMAP's invalid id is the largest uint64, which is -1 as an int64.
             point3d_ids=np.array([p.point3D_id for p in points], np.uint64).astype(np.int64),
         )
-    if not reconstruction.num_points3D():
-        return ColmapModel(cameras, images, ColmapPoints.empty())
     ids, xyz, rgb, err, tracks = [], [], [], [], []
     for point_id, point in reconstruction.points3D.items():
         ids.append(point_id)
@@ -408,8 +394,8 @@ def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> Col
         tracks.append(np.array(track, np.int32).reshape(-1, 2))
     points = ColmapPoints(
         np.array(ids, np.int64),
-        np.array(xyz, np.float64),
-        np.array(rgb, np.uint8),
+        np.array(xyz, np.float64).reshape(-1, 3),
+        np.array(rgb, np.uint8).reshape(-1, 3),
         np.array(err, np.float64),
         tracks,
     )

@@ -15,9 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from PIL import Image
 
-from neuralsurf.atomic import atomic_write_bytes
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh.decimate import decimate
 from neuralsurf.mesh.extract import Mesh, crop_to_sphere, extract_mesh, transform
@@ -31,6 +29,7 @@ from neuralsurf.mesh.texture import (
     render_textured,
     vertex_colors,
 )
+from neuralsurf.render.files import save_png
 
 if TYPE_CHECKING:
     from neuralsurf.run import Run
@@ -51,25 +50,9 @@ def radiance_fn(run: Run) -> RadianceFn:
     return radiance
 
 
-def _scene(run: Run, split: str):
-    from neuralsurf.data.load import load_scene
-
-    d = run.data
-    return load_scene(
-        d.path,
-        split=split,
-        downscale=run.cfg.downscale,
-        format=d.format,
-        holdout_every=d.holdout_every,
-        center=d.center,
-        radius=d.radius,
-        streaming=True,
-    )
-
-
 def training_cameras(run: Run) -> Cameras:
     """The cameras the run was trained on, in its normalised frame (images are not read)."""
-    scene = _scene(run, "train")
+    scene = run.data.load("train", run.cfg.downscale, streaming=True)
     return Cameras(scene.K.double().numpy(), scene.c2w.double().numpy(), scene.width, scene.height)
 
 
@@ -139,9 +122,9 @@ def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
     """A PNG of the first held-out photo (a training photo when there are none) beside the
     textured mesh (world coordinates) drawn from that photo's camera."""
     try:
-        scene = _scene(run, "test")
+        scene = run.data.load("test", run.cfg.downscale, streaming=True)
     except NeuralsurfError:
-        scene = _scene(run, "train")
+        scene = run.data.load("train", run.cfg.downscale, streaming=True)
     cams = Cameras(
         scene.K[:1].double().numpy(), scene.c2w[:1].double().numpy(), scene.width, scene.height
     )
@@ -150,6 +133,5 @@ def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
     drawn = render_textured(local, cams, 0, background)
     photo = scene.image(0).numpy()
     both = np.concatenate([photo, drawn], 1)
-    image = Image.fromarray(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8))
-    atomic_write_bytes(path, lambda f: image.save(f, format="png"))
+    save_png(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8), Path(path))
     return Path(path)
