@@ -51,15 +51,15 @@ class ErrorMap:
         self, idx: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor, error: torch.Tensor
     ) -> None:
         """Record each ray's colour error (R,) in its tile (the mean, where several rays of
-        the step fell in one); rays whose error is not finite are left out."""
+        the step fell in one); rays whose error is not finite are left out. No value is
+        converted to a Python number: nothing here waits for a device."""
         error = error.detach().float().cpu()
         finite = torch.isfinite(error)
-        if not bool(finite.all()):
-            idx, cols, rows, error = idx[finite], cols[finite], rows[finite], error[finite]
+        idx, cols, rows, error = idx[finite], cols[finite], rows[finite], error[finite]
         if error.numel() == 0:
             return
         if not self.started:
-            self.errors.fill_(float(error.mean()))
+            self.errors.fill_(error.mean())
             self.started = True
         cell = (idx * self.tiles_y + rows // self.tile) * self.tiles_x + cols // self.tile
         self.errors.scatter_reduce_(0, cell, error, reduce="mean", include_self=False)

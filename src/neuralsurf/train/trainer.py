@@ -194,6 +194,7 @@ class Trainer:
             cols = torch.randint(0, self.scene.width, (n,), generator=g)
             rows = torch.randint(0, self.scene.height, (n,), generator=g)
         keys = self.step * n + torch.arange(n, dtype=torch.int64)
+        self._drawn = idx, cols, rows  # the whole batch, for the error map
         share = slice(
             self.group.rank * n // self.group.world, (self.group.rank + 1) * n // self.group.world
         )
@@ -246,6 +247,10 @@ class Trainer:
         loss, parts = losses.step_loss(
             out, target, mask, cfg.schedule, values.curvature_weight, counted, per_process
         )
+        error = None
+        if self.error_map is not None:  # of all processes' rays, copied during the backward
+            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
+            error = error.to("cpu", non_blocking=True)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         fault = non_finite(loss, self.model.parameters(), self.group, self.device)
@@ -253,10 +258,8 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
         else:
             self.optimizer.step()
-        if self.error_map is not None and not fault:  # the same map on every process
-            drawn = self.group.concat(torch.stack([idx_d, cols_d, rows_d], -1)).cpu()
-            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
-            self.error_map.update(*drawn.unbind(-1), error)
+        if error is not None and not fault:  # the fault check has waited for the copy
+            self.error_map.update(*self._drawn, error)
         # Tensors stay on the device: converting them (a host sync each) waits for the steps
         # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
