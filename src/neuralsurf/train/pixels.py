@@ -1,12 +1,12 @@
 """Which pixels a step trains on: uniformly at random, or where the colour error is.
 
-:class:`ErrorMap` is instant-ngp's error map: every training image is cut into tiles of
+:class:`ErrorMap` follows instant-ngp's error map: every training image is cut into tiles of
 ``tile`` x ``tile`` pixels, each tile remembers the colour error of the last rays drawn in it,
 and a share of each step's rays (``1 - uniform_share``) is drawn tile by tile in proportion
 to that error, the rest uniformly over all pixels so that every tile's error stays current.
 Rays go where the model is still wrong (edges, texture) instead of on the pixels it already
-matches (a plain background). The colour loss is not reweighted: the hard pixels count more
-on purpose, as in instant-ngp.
+matches (a plain background). The colour loss is not reweighted by the draw probability: the
+hard pixels count more on purpose.
 """
 
 from __future__ import annotations
