@@ -16,6 +16,16 @@ import math
 import torch
 
 
+def uniform_pixels(
+    n: int, n_images: int, width: int, height: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``n`` pixels drawn uniformly from all images: image index, column and row, (n,) long."""
+    idx = torch.randint(0, n_images, (n,), generator=generator)
+    cols = torch.randint(0, width, (n,), generator=generator)
+    rows = torch.randint(0, height, (n,), generator=generator)
+    return idx, cols, rows
+
+
 class ErrorMap:
     def __init__(self, n_images: int, width: int, height: int, tile: int, uniform_share: float):
         self.n, self.width, self.height, self.tile = n_images, width, height, tile
@@ -30,9 +40,7 @@ class ErrorMap:
         """``n`` pixels: image index, column and row, each (n,) long."""
         n_err = 0 if not self.started else int(round(n * (1.0 - self.uniform_share)))
         n_uni = n - n_err
-        idx = torch.randint(0, self.n, (n_uni,), generator=generator)
-        cols = torch.randint(0, self.width, (n_uni,), generator=generator)
-        rows = torch.randint(0, self.height, (n_uni,), generator=generator)
+        idx, cols, rows = uniform_pixels(n_uni, self.n, self.width, self.height, generator)
         if n_err == 0:
             return idx, cols, rows
         cell = torch.multinomial(self.errors + 1e-8, n_err, replacement=True, generator=generator)

@@ -46,7 +46,7 @@ from neuralsurf.settings.schedules import growth_of, step_values
 from neuralsurf.train import losses
 from neuralsurf.train.faults import FaultPolicy, non_finite
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
-from neuralsurf.train.pixels import ErrorMap
+from neuralsurf.train.pixels import ErrorMap, uniform_pixels
 from neuralsurf.train.preflight import check_fits, check_memory, check_processes
 from neuralsurf.train.run_folder import RunFolder, StepLog
 from neuralsurf.train.stopping import Stopping
@@ -190,9 +190,9 @@ class Trainer:
         if self.error_map is not None:
             idx, cols, rows = self.error_map.draw(n, g)
         else:
-            idx = torch.randint(0, len(self.scene), (n,), generator=g)
-            cols = torch.randint(0, self.scene.width, (n,), generator=g)
-            rows = torch.randint(0, self.scene.height, (n,), generator=g)
+            idx, cols, rows = uniform_pixels(
+                n, len(self.scene), self.scene.width, self.scene.height, g
+            )
         keys = self.step * n + torch.arange(n, dtype=torch.int64)
         self._drawn = idx, cols, rows  # the whole batch, for the error map
         share = slice(
