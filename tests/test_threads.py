@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import os
-
 import torch
 
 from neuralsurf.cores import available_cores
 from neuralsurf.train.threads import ThreadShare, machine_busy_seconds, threads_for
 
 
-def write_stat(path, busy_ticks: int, cores: int, nice_ticks: int = 0) -> None:
-    lines = [f"cpu  {busy_ticks} {nice_ticks} 0 1000 0 0 0 0 0 0"]
+def write_stat(path, busy_ticks: int, cores: int) -> None:
+    lines = [f"cpu  {busy_ticks} 0 0 1000 0 0 0 0 0 0"]
     lines += [f"cpu{i} 0 0 0 0 0 0 0 0 0 0" for i in range(cores)]
     path.write_text("\n".join(lines + ["intr 0"]) + "\n")
 
@@ -49,34 +47,5 @@ def test_gives_a_core_back_while_another_process_is_busy_and_takes_it_again(tmp_
         seen = [share.tick() for _ in range(2)]  # the machine is idle again
         assert seen == [None, 2] and torch.get_num_threads() == 2
         assert share.tick() is None  # no change, nothing to do
-    finally:
-        torch.set_num_threads(before)
-
-
-def test_niced_work_is_not_counted_unless_training_is_niced_too(tmp_path):
-    assert ThreadShare(2).niced == (os.getpriority(os.PRIO_PROCESS, 0) > 0)
-    stat = tmp_path / "stat"
-    write_stat(stat, 100, available_cores(), nice_ticks=50)
-    hz = os.sysconf("SC_CLK_TCK")
-    assert machine_busy_seconds(stat, niced=False) == 100 / hz
-    assert machine_busy_seconds(stat) == 150 / hz
-
-
-def test_training_keeps_its_cores_beside_a_niced_process(tmp_path):
-    stat = tmp_path / "stat"
-    cores = available_cores()
-    write_stat(stat, 0, cores)
-    before = torch.get_num_threads()
-    share = ThreadShare(2, every=0.0, stat=stat, niced=False)
-    as_niced = ThreadShare(2, every=0.0, stat=stat, niced=True)
-    assert share.enabled and as_niced.enabled
-    try:
-        niced, seen = 0, []
-        for _ in range(3):  # a niced process keeps every core busy
-            niced += 10**9
-            write_stat(stat, 0, cores, nice_ticks=niced)
-            assert share.tick() is None  # a training at normal priority keeps its threads
-            seen.append(as_niced.tick())  # a niced one shares with its peers
-        assert share.threads == 2 and seen[:2] == [None, 1]
     finally:
         torch.set_num_threads(before)

@@ -23,12 +23,11 @@ from neuralsurf.cores import available_cores
 STAT = Path("/proc/stat")
 
 
-def machine_busy_seconds(stat: Path = STAT, niced: bool = True) -> float | None:
+def machine_busy_seconds(stat: Path = STAT) -> float | None:
     """CPU seconds every core of the machine has spent busy since boot (steal included: a
-    core the hypervisor took is not ours either), without the time of processes at a nice
-    level above 0 unless ``niced``; None where ``/proc/stat`` is missing or describes more
-    cores than this process may run on (a container on a larger host: the other tenants'
-    load is not ours to avoid)."""
+    core the hypervisor took is not ours either), or None where ``/proc/stat`` is missing or
+    describes more cores than this process may run on (a container on a larger host: the
+    other tenants' load is not ours to avoid)."""
     try:
         lines = stat.read_text().splitlines()
     except OSError:
@@ -38,7 +37,7 @@ def machine_busy_seconds(stat: Path = STAT, niced: bool = True) -> float | None:
     user, nice, system, _idle, _iowait, irq, softirq, steal = (
         int(v) for v in lines[0].split()[1:9]
     )
-    return (user + nice * niced + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
 
 
 def threads_for(cores: int, others: float, most: int) -> int:
@@ -51,24 +50,19 @@ class ThreadShare:
 
     ``tick()`` is cheap (a clock read) and is called once per training step; every
     ``every`` seconds it measures, and a new thread count is applied once two measurements
-    in a row agree on it (a short burst elsewhere does not make it flip). Work someone has
-    niced (a browser showing the viewer, ``nice make``) is not counted while training runs
-    at normal priority: the scheduler gives it only what training leaves, as it was asked to.
+    in a row agree on it (a short burst elsewhere does not make it flip).
     """
 
-    def __init__(self, most: int, every: float = 2.0, stat: Path = STAT, niced: bool | None = None):
+    def __init__(self, most: int, every: float = 2.0, stat: Path = STAT):
         self.most, self.every, self.stat = most, every, stat
         self.cores = available_cores()
         self.threads = most
-        # Our own time is in the nice column when we are niced: count it, to subtract it.
-        self.niced = os.getpriority(os.PRIO_PROCESS, 0) > 0 if niced is None else niced
         self.enabled = most > 1 and machine_busy_seconds(stat) is not None
         self._wanted: int | None = None
         self._mark = self._sample() if self.enabled else None
 
     def _sample(self) -> tuple[float, float, float]:
-        busy = machine_busy_seconds(self.stat, self.niced) or 0.0
-        return time.monotonic(), busy, time.process_time()
+        return time.monotonic(), machine_busy_seconds(self.stat) or 0.0, time.process_time()
 
     def tick(self) -> int | None:
         """The new thread count when it changed, else None."""
