@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tiny import DDP_SCENE, TINY_SET, ddp_config
+from tiny import DDP_SCENE, ddp_config, tiny_args
 
 from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
@@ -78,8 +78,7 @@ def test_two_processes_match_one_and_resume_on_one(tmp_path):
 def test_cli_nproc_launches_torchrun_and_rank0_writes(tmp_path, capfd):
     run = tmp_path / "run"
     args = ["fit", DDP_SCENE, "-o", str(run), "--iterations", "4", "--nproc", "2", "--quiet"]
-    for item in [*TINY_SET, "mesh_block=8"]:
-        args += ["--set", item]
+    args += tiny_args("mesh_block=8")
     assert main(args) == 0
     out = capfd.readouterr().out
     assert "training on 2 processes (cpu): 64 rays per step in all, 32 per process" in out

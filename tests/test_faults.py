@@ -13,13 +13,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny import TINY_SET
+from tiny import TINY_SET, tiny_args, tiny_config
 
 from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.settings.config import apply_overrides
-from neuralsurf.settings.presets import preset
 from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:sphere?views=8&size=24"
@@ -112,7 +110,7 @@ def test_sigkill_anywhere_then_resume_loses_at_most_one_interval(tmp_path):
 
 def test_sigterm_writes_a_final_checkpoint(tmp_path):
     run = tmp_path / "run"
-    sets = [a for item in [*TINY_SET, "checkpoint_every=1000"] for a in ("--set", item)]
+    sets = tiny_args("checkpoint_every=1000")
     proc = fit_process(run, SCENE, *sets)
     wait_for(lambda: max(logged_steps(run), default=0) >= 3, proc)
     proc.send_signal(signal.SIGTERM)
@@ -120,14 +118,6 @@ def test_sigterm_writes_a_final_checkpoint(tmp_path):
     assert proc.returncode == 130 and "stopped by SIGTERM" in out and "--resume" in out
     step = load_checkpoint(run / "checkpoint.pt")["step"]
     assert step >= 3 and step == max(logged_steps(run))
-
-
-def tiny(iterations: int, **kw):
-    cfg = apply_overrides(preset("neuralangelo-fast"), [*TINY_SET, "val_every=0"])
-    cfg.schedule.iterations = iterations
-    for k, v in kw.items():
-        setattr(cfg, k, v)
-    return cfg
 
 
 def poison(trainer: Trainer, steps: set[int] | None) -> None:
@@ -153,7 +143,7 @@ def finite(trainer: Trainer) -> bool:
 
 
 def test_a_nan_step_is_skipped_and_logged(tmp_path, capsys):
-    trainer = Trainer(tiny(12, checkpoint_every=4), DataSpec(SCENE), tmp_path / "run")
+    trainer = Trainer(tiny_config(12, "checkpoint_every=4"), DataSpec(SCENE), tmp_path / "run")
     poison(trainer, {6, 7})
     trainer.fit(progress=False)
     assert trainer.step == 12 and finite(trainer) and trainer.faults.lr_scale == 1.0
@@ -162,7 +152,7 @@ def test_a_nan_step_is_skipped_and_logged(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "step 6: non-finite loss or gradient, step skipped (1 in a row)" in err
     # A skipped step leaves every parameter untouched.
-    trainer2 = Trainer(tiny(12), DataSpec(SCENE), tmp_path / "run2")
+    trainer2 = Trainer(tiny_config(12), DataSpec(SCENE), tmp_path / "run2")
     poison(trainer2, None)
     snapshot_before = {k: v.clone() for k, v in trainer2.model.state_dict().items()}
     metrics = trainer2.train_step()
@@ -172,7 +162,7 @@ def test_a_nan_step_is_skipped_and_logged(tmp_path, capsys):
 
 
 def test_repeated_faults_roll_back_with_a_lower_learning_rate(tmp_path, capsys):
-    cfg = tiny(20, checkpoint_every=5, fault_patience=3)
+    cfg = tiny_config(20, "checkpoint_every=5", "fault_patience=3")
     trainer = Trainer(cfg, DataSpec(SCENE), tmp_path / "run")
     poison(trainer, {8, 9, 10})  # three in a row at steps 8-10: back to the step-5 checkpoint
     trainer.fit(progress=False)
@@ -188,7 +178,7 @@ def test_repeated_faults_roll_back_with_a_lower_learning_rate(tmp_path, capsys):
 
 
 def test_faults_that_never_stop_end_in_a_clear_error(tmp_path):
-    cfg = tiny(50, checkpoint_every=5, fault_patience=2, fault_max_rollbacks=2)
+    cfg = tiny_config(50, "checkpoint_every=5", "fault_patience=2", "fault_max_rollbacks=2")
     trainer = Trainer(cfg, DataSpec(SCENE), tmp_path / "run")
     poison(trainer, None)
     with pytest.raises(NeuralsurfError, match="keeps producing non-finite values"):

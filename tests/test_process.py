@@ -22,7 +22,7 @@ from align import (
 )
 from builders import look_at
 from PIL import Image
-from tiny import TINY_SET
+from tiny import tiny_args
 
 from neuralsurf.cli import main
 from neuralsurf.data import neus
@@ -101,8 +101,7 @@ def test_dtu_subset_end_to_end(shared_data, tmp_path, capsys):
     run = tmp_path / "run"
     args = ["fit", str(data), "-o", str(run), "--iterations", "2", "--quiet", "--no-mesh"]
     args += ["--center", *map(str, center), "--radius", str(r)]
-    for item in TINY_SET:
-        args += ["--set", item]
+    args += tiny_args()
     assert main(args) == 0
     assert (run / "checkpoint.pt").is_file()
 

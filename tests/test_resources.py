@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 from builders import SAMPLING, TINY_SCENE, call, snapshot, sphere_model, state, train_tiny
-from tiny import TINY_SET
+from tiny import tiny_args
 
 import neuralsurf.atomic
 from neuralsurf.atomic import atomic_write, atomic_write_bytes, check_writable
@@ -188,8 +188,7 @@ def test_check_writable(tmp_path, unwritable):
 
 def fit_args(run: Path) -> list[str]:
     args = ["fit", TINY_SCENE, "-o", str(run), "--iterations", "2", "--quiet", "--no-mesh"]
-    for item in TINY_SET:
-        args += ["--set", item]
+    args += tiny_args()
     return args
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from tiny import TINY_SET
+from tiny import tiny_args
 
 from neuralsurf.cli import main
 from neuralsurf.settings.config import TrainConfig
@@ -63,7 +63,7 @@ def call(argv: list[str]) -> int:
 @given(items=st.lists(st.tuples(st.sampled_from(KEYS), VALUE), min_size=1, max_size=3))
 def test_random_settings_run_or_are_refused_in_one_line(tmp_path_factory, capsys, items):
     run = Path(tmp_path_factory.mktemp("fuzz")) / "run"
-    sets = [a for item in TINY_SET for a in ("--set", item)]
+    sets = tiny_args()
     for key, value in items:
         sets += ["--set", f"{key}={json.dumps(value)}"]
     threads = torch.get_num_threads()

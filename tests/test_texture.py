@@ -16,7 +16,7 @@ import torch
 import trimesh
 from builders import look_at
 from PIL import Image
-from tiny import TINY_SET
+from tiny import tiny_args
 
 from neuralsurf.cli import main
 from neuralsurf.errors import NeuralsurfError
@@ -245,8 +245,7 @@ def run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("textured") / "run"
     args = ["fit", SCENE, "-o", str(out), "--iterations", "10", "--quiet"]
     args += ["--texture", "--target-faces", "400", "--texture-size", "64"]
-    for item in TINY_SET:
-        args += ["--set", item]
+    args += tiny_args()
     assert main(args) == 0
     return out
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 from builders import make_rig, write_transforms_capture
-from tiny import TINY_SET, tiny_config
+from tiny import tiny_args, tiny_config
 
 from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
@@ -169,7 +169,7 @@ def test_resume_reproduces_the_next_step_exactly(tmp_path, pixels):
     n = 3
     # Schedules that do not depend on the number of iterations (no lr decay, no annealing),
     # so changing iterations from N to N+1 on resume changes nothing else.
-    cfg = tiny_config(n + 1, decay_at=(), anneal_end=0.0)
+    cfg = tiny_config(n + 1, "schedule.decay_at=[]", "schedule.anneal_end=0")
     cfg = dataclasses.replace(cfg, pixel_sampling=pixels, error_tile=4)
     a = Trainer(cfg, DataSpec(SCENE), tmp_path / "a")
     a.fit(progress=False)
@@ -288,8 +288,7 @@ def test_existing_run_needs_resume(tmp_path):
 def test_cli_fit_end_to_end(tmp_path, capsys):
     run = tmp_path / "run"
     args = ["fit", SCENE, "-o", str(run), "--iterations", "5", "--quiet"]
-    for item in TINY_SET:
-        args += ["--set", item]
+    args += tiny_args()
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "completed at step 5" in out and "mesh.ply" in out

@@ -14,17 +14,15 @@ from pathlib import Path
 
 import pytest
 from builders import make_rig, write_rgb, write_transforms_capture
-from tiny import TINY_SET
+from tiny import tiny_args, tiny_config
 
 from neuralsurf.cli import main
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.lock import folder_lock
 from neuralsurf.process.pipeline import MARKER, clean_leftovers
-from neuralsurf.settings.config import apply_overrides
-from neuralsurf.settings.presets import preset
 from neuralsurf.train.trainer import Trainer
 
-TINY = [a for item in TINY_SET for a in ("--set", item)]
+TINY = tiny_args()
 
 
 def call(argv: list[str]) -> int:
@@ -228,9 +226,7 @@ def test_a_run_that_never_trained_does_not_block_a_rerun(tmp_path, capsys):
     cap = capture(tmp_path / "cap", seed=0)
     run = tmp_path / "run"
     # What a fit killed in its first step leaves: the start-of-run checkpoint, at step 0.
-    trainer = Trainer(
-        apply_overrides(preset("neuralangelo-fast"), TINY_SET), DataSpec(str(cap)), run
-    )
+    trainer = Trainer(tiny_config(2), DataSpec(str(cap)), run)
     run.mkdir()
     trainer.save()
     rc = call(["fit", str(cap), "-o", str(run), "--quiet", "--iterations", "2", "--no-mesh", *TINY])

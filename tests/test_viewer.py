@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from tiny import TINY_SET
+from tiny import tiny_args
 
 from neuralsurf.checkpoint import load_checkpoint
 from neuralsurf.cli import main
@@ -194,9 +194,7 @@ def test_a_closed_gate_refuses_slices_and_serves_freely_while_paused():
 
 def train_tiny(run_dir: Path, iterations: int = 30, extra: tuple[str, ...] = ()) -> list[str]:
     args = [SCENE, "-o", str(run_dir), "--iterations", str(iterations), "--quiet", "--no-mesh"]
-    for item in (*TINY_SET, "val_every=0", *extra):
-        args += ["--set", item]
-    return args
+    return args + tiny_args("val_every=0", *extra)
 
 
 @pytest.fixture(scope="module")

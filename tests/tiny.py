@@ -1,6 +1,7 @@
-"""Settings that shrink neuralangelo-fast to milliseconds per step: as a config for tests
-that build a Trainer (:func:`tiny_config`), and as ``--set`` items for command-line tests
-(also read by the torchrun worker ``ddp_worker.py``)."""
+"""The one set of settings that shrinks neuralangelo-fast to milliseconds per step, for every
+test that trains: as ``--set`` items for command-line tests (:func:`tiny_args`, also read by
+the torchrun worker ``ddp_worker.py``) and as a config for tests that build a Trainer
+(:func:`tiny_config`)."""
 
 TINY_SET = [
     "model.sdf.grid.levels=4",
@@ -18,18 +19,35 @@ TINY_SET = [
     "rays_per_step=64",
     "schedule.warmup=2",
     "schedule.init_active_levels=2",
+    "schedule.level_steps=10",  # every level active by step 21
+    "schedule.curvature_warmup=10",
     "log_every=1",
     "val_every=5",
     "mesh_resolution=32",
     "device=cpu",
 ]
 
+
+def tiny_args(*extra: str) -> list[str]:
+    """:data:`TINY_SET` and ``extra`` as ``--set`` arguments of a command."""
+    return [a for item in (*TINY_SET, *extra) for a in ("--set", item)]
+
+
+def tiny_config(iterations: int = 30, *extra: str):
+    """:data:`TINY_SET` as a config of ``iterations`` steps, without validation renders or
+    periodic checkpoints, then ``extra`` items (``key=value`` as for ``--set``)."""
+    from neuralsurf.settings.config import apply_overrides
+    from neuralsurf.settings.presets import preset
+
+    items = [*TINY_SET, "val_every=0", "checkpoint_every=0", f"schedule.iterations={iterations}"]
+    return apply_overrides(preset("neuralangelo-fast"), [*items, *extra])
+
+
 DDP_SCENE = "synthetic:torus?views=8&size=24"
 
 # Schedules that do not depend on the run's length (no decay milestones, no annealing), so
 # that k steps then a resume to 2k equal 2k steps; occupancy on, for ragged samples per ray.
-DDP_SET = [
-    *TINY_SET,
+DDP_EXTRA = [
     "schedule.decay_at=[]",
     "schedule.anneal_end=0",
     "schedule.level_steps=3",
@@ -42,41 +60,4 @@ DDP_SET = [
 
 
 def ddp_config(iterations: int):
-    from neuralsurf.settings.config import apply_overrides
-    from neuralsurf.settings.presets import preset
-
-    cfg = apply_overrides(preset("neuralangelo-fast"), DDP_SET)
-    cfg.schedule.iterations = iterations
-    return cfg
-
-
-def tiny_config(iterations: int = 30, **schedule):
-    """neuralangelo-fast shrunk to a few milliseconds per step."""
-    import dataclasses
-
-    from neuralsurf.encoding.hashgrid import HashGridConfig
-    from neuralsurf.field.color import ColorConfig
-    from neuralsurf.render.renderer import SamplingConfig
-    from neuralsurf.settings.presets import preset
-
-    cfg = preset("neuralangelo-fast")
-    cfg.model.sdf.grid = HashGridConfig(
-        levels=4, features=2, log2_table=12, min_res=8, max_res=32, backend="torch"
-    )
-    cfg.model.sdf.hidden, cfg.model.sdf.feature_dim = 32, 16
-    cfg.model.color = ColorConfig(hidden=32, layers=1, sh_degree=2)
-    cfg.sampling = SamplingConfig(coarse=16, importance_rounds=1, importance=8)
-    cfg.rays_per_step = 128
-    cfg.schedule = dataclasses.replace(
-        cfg.schedule,
-        iterations=iterations,
-        warmup=5,
-        level_steps=10,
-        init_active_levels=2,
-        curvature_warmup=10,
-        **schedule,
-    )
-    cfg.device = "cpu"
-    cfg.log_every, cfg.val_every, cfg.checkpoint_every = 1, 0, 0
-    cfg.mesh_resolution = 32
-    return cfg
+    return tiny_config(iterations, *DDP_EXTRA)
