@@ -32,8 +32,6 @@ from neuralsurf.run import open_run
 from neuralsurf.viewer.gate import GateClosed, StepGate
 from neuralsurf.viewer.geometry import (
     Similarity,
-    matrix_from_quat,
-    quat_from_matrix,
     up_direction,
     view_intrinsics,
     z_depth,
@@ -53,20 +51,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 # -- geometry ---------------------------------------------------------------------------------
-
-
-def test_quaternions_round_trip_every_branch():
-    rng = np.random.default_rng(0)
-    # Half turns about each axis take the branches where the trace is not the largest term.
-    rotations = [random_rotation(rng) for _ in range(50)]
-    rotations += [np.diag(d) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
-    for r in rotations:
-        q = quat_from_matrix(r)
-        assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
-        np.testing.assert_allclose(matrix_from_quat(q), r, atol=1e-10)
-    # viser's convention: (w, x, y, z), a quarter turn about z maps x to y.
-    q = np.array([math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)])
-    np.testing.assert_allclose(matrix_from_quat(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
 
 
 def test_world_and_normalised_camera_poses_round_trip():

@@ -122,13 +122,6 @@ def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def rotmat_to_qvec(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (3, 3)."""
-    x, y, z, w = Rotation.from_matrix(r).as_quat()
-    q = np.array([w, x, y, z])
-    return -q if w < 0 else q
-
-
 # --- finding the model ------------------------------------------------------------------------
 
 

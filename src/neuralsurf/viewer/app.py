@@ -25,14 +25,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import viser
+import viser.transforms as tf
 
 from neuralsurf.data.scene import Scene
 from neuralsurf.viewer.gate import GateClosed
 from neuralsurf.viewer.geometry import (
     FAR,
     Similarity,
-    matrix_from_quat,
-    quat_from_matrix,
     sphere_circles,
     thumbnail,
     up_direction,
@@ -217,7 +216,7 @@ class Viewer:
                 thickness=1.5,
                 thickness_units="screen",
                 color=(230, 120, 40),
-                wxyz=quat_from_matrix(rot),
+                wxyz=tf.SO3.from_matrix(rot).wxyz,
                 position=pos,
             )
             f.on_click(self._jump_to(CameraState(rot, pos, fov, scene.width / scene.height)))
@@ -249,7 +248,7 @@ class Viewer:
             client.camera.fov = float(cam.fov_y)
             client.camera.position = tuple(cam.position.tolist())
             client.camera.look_at = tuple((cam.position + ahead * forward).tolist())
-            client.camera.wxyz = tuple(quat_from_matrix(cam.rotation).tolist())
+            client.camera.wxyz = tuple(tf.SO3.from_matrix(cam.rotation).wxyz.tolist())
 
     # -- controls -------------------------------------------------------------------------------
     def _controls(self, max_side: int, mesh_resolution: int) -> None:
@@ -312,7 +311,7 @@ class Viewer:
     def camera_of(self, client: viser.ClientHandle) -> CameraState:
         cam = client.camera
         return CameraState(
-            matrix_from_quat(np.asarray(cam.wxyz)),
+            tf.SO3(np.asarray(cam.wxyz, np.float64)).as_matrix(),
             np.asarray(cam.position, np.float64),
             float(cam.fov),
             float(cam.aspect),

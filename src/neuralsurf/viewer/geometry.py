@@ -13,9 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-# viser's cameras take (w, x, y, z) quaternions, COLMAP's convention too.
-from neuralsurf.data.colmap import qvec_to_rotmat as matrix_from_quat  # noqa: F401
-from neuralsurf.data.colmap import rotmat_to_qvec as quat_from_matrix  # noqa: F401
 from neuralsurf.render.image import to_uint8
 
 
