@@ -7,9 +7,8 @@ import argparse
 from pathlib import Path
 
 from neuralsurf.errors import NeuralsurfError
+from neuralsurf.mesh.io import SAVE_SUFFIXES
 from neuralsurf.mesh.texture import check_texture_size
-
-MESH_SUFFIXES = (".ply", ".obj", ".glb")
 
 
 def add_scene_options(p: argparse.ArgumentParser) -> None:
@@ -36,8 +35,8 @@ def add_scene_options(p: argparse.ArgumentParser) -> None:
 
 def check_mesh_options(out: Path, texture: bool, texture_size: int, target_faces) -> None:
     """The one-line errors of bad output/decimation/texture options, before any work."""
-    if out.suffix.lower() not in MESH_SUFFIXES:
-        raise NeuralsurfError(f"output '{out}' must end in {', '.join(MESH_SUFFIXES)}")
+    if out.suffix.lower() not in SAVE_SUFFIXES:
+        raise NeuralsurfError(f"output '{out}' must end in {', '.join(SAVE_SUFFIXES)}")
     if target_faces is not None and target_faces < 1:
         raise NeuralsurfError(f"--target-faces must be at least 1, got {target_faces}")
     if texture:

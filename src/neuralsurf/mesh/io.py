@@ -129,15 +129,10 @@ def textured_files(mesh: TexturedMesh, path: Path) -> dict[Path, bytes]:
                 path.with_suffix(".mtl"): _mtl(name, f"{name}.png").encode(),
                 path: text.encode(),
             }
-        case ".ply":
+        case _:  # .ply: save_mesh refuses every other suffix first
             raise NeuralsurfError(
                 f"cannot save a textured mesh as {where(path)}: PLY carries vertex colours, "
                 "not a texture (save as .glb or .obj, or leave out --texture)"
-            )
-        case suffix:
-            raise NeuralsurfError(
-                f"cannot save mesh {where(path)}: unknown format '{suffix}' "
-                f"(expected {', '.join(SAVE_SUFFIXES)})"
             )
 
 
@@ -147,25 +142,22 @@ def save_mesh(mesh: Mesh | TexturedMesh, path: Path | str) -> None:
     A :class:`TexturedMesh` is saved as .glb (texture embedded) or .obj (with NAME.mtl and
     NAME.png beside it, written before the .obj that names them)."""
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in SAVE_SUFFIXES:
+        raise NeuralsurfError(
+            f"cannot save mesh {where(path)}: unknown format '{suffix}' "
+            f"(expected {', '.join(SAVE_SUFFIXES)})"
+        )
     if isinstance(mesh, TexturedMesh):
         for file, data in textured_files(mesh, path).items():
             atomic_write(file, data)
         return
-    suffix = path.suffix.lower()
-    match suffix:
-        case ".ply":
-            data = ply_bytes(mesh)
-        case ".obj" | ".glb":
-            tm = trimesh.Trimesh(
-                mesh.vertices, mesh.faces, vertex_colors=mesh.colors, process=False
-            )
-            data = tm.export(file_type=suffix[1:])
-            data = data.encode() if isinstance(data, str) else data
-        case _:
-            raise NeuralsurfError(
-                f"cannot save mesh {where(path)}: unknown format '{suffix}' "
-                f"(expected {', '.join(SAVE_SUFFIXES)})"
-            )
+    if suffix == ".ply":
+        data = ply_bytes(mesh)
+    else:
+        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=mesh.colors, process=False)
+        data = tm.export(file_type=suffix[1:])
+        data = data.encode() if isinstance(data, str) else data
     atomic_write(path, data)
 
 
