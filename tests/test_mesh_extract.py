@@ -133,12 +133,7 @@ def test_level_and_empty_domain():
     assert len(empty.faces) == 0 and len(empty.vertices) == 0
 
 
-def test_colours_from_sdf_normals():
-    mesh = extract(sphere, 33, color_fn=lambda p, n: (n + 1) / 2)
-    assert mesh.colors is not None and mesh.colors.shape == (len(mesh.vertices), 3)
-    assert mesh.colors.dtype == np.uint8
-    expected = (mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True) + 1) / 2
-    assert np.abs(mesh.colors / 255.0 - expected).max() < 0.02
+def test_no_colours_without_a_colour_network():
     assert extract(sphere, 17).colors is None
 
 
@@ -222,7 +217,8 @@ def test_keep_largest_component_and_transform():
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
 def test_save_load_round_trip(tmp_path, suffix):
-    mesh = extract(sphere, 17, color_fn=lambda p, n: (n + 1) / 2)
+    mesh = extract(sphere, 17)
+    mesh.colors = np.random.default_rng(0).integers(0, 256, (len(mesh.vertices), 3))
     path = tmp_path / f"m{suffix}"
     save_mesh(mesh, path)
     back = load_mesh(path)

@@ -31,6 +31,7 @@ from neuralsurf.mesh.texture import (
     project_and_normal,
     rasterize,
     render_textured,
+    vertex_colors,
 )
 
 SCENE = "synthetic:sphere?views=8&size=24"
@@ -127,6 +128,15 @@ def test_projection_onto_level_set_and_normals():
     far = torch.tensor([[0.9, 0.0, 0.0]])
     moved = project_and_normal(sphere_sdf, far, h=1 / 256, steps=1)[0]
     assert abs(0.9 - float(moved[0, 0]) - 4 / 256) < 1e-6  # a step is at most 4 h
+
+
+def test_vertex_colours_from_sdf_normals():
+    dense = extract_mesh(sphere_sdf, ((-1.0,) * 3, (1.0,) * 3), 33, progress=False)
+    mesh = vertex_colors(dense, sphere_sdf, lambda x, n, d: (n + 1) / 2, h=1 / 256)
+    assert mesh.colors is not None and mesh.colors.shape == (len(mesh.vertices), 3)
+    assert mesh.colors.dtype == np.uint8
+    expected = (mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True) + 1) / 2
+    assert np.abs(mesh.colors / 255.0 - expected).max() < 0.02
 
 
 def test_fill_empty_keeps_every_mip_level_free_of_black():

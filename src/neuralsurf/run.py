@@ -30,6 +30,7 @@ from neuralsurf.mesh.extract import (
     keep_largest_component,
     transform,
 )
+from neuralsurf.mesh.texture import RadianceFn, vertex_colors
 from neuralsurf.render.image import ImageRender, render_view
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState
@@ -79,15 +80,15 @@ class Run:
 
         return sdf
 
-    def color_fn(self):
-        """Vertex colours: the colour network seen from the outside (view direction = -normal)."""
+    def radiance_fn(self) -> RadianceFn:
+        """The colour network at points, normals and view directions (mean appearance)."""
         state = self.field_state()
 
-        def color(x: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-            _, feat = self.model.sdf(x, state.level_mask)
-            return self.model.color(x, normal, -normal, feat, None)
+        def radiance(x: torch.Tensor, normal: torch.Tensor, view_dir: torch.Tensor) -> torch.Tensor:
+            _, feature = self.model.sdf(x, state.level_mask)
+            return self.model.color(x, normal, view_dir, feature, None)
 
-        return color
+        return radiance
 
     def mesh(
         self,
@@ -113,7 +114,6 @@ class Run:
             ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
             resolution,
             block=block,
-            color_fn=self.color_fn() if colors else None,
             progress=progress,
             device=self.device,
             group=group,
@@ -129,6 +129,9 @@ class Run:
             )
         if keep_largest:
             mesh = keep_largest_component(mesh)
+        if colors:
+            h = self.field_state().eps
+            mesh = vertex_colors(mesh, self.sdf_fn(), self.radiance_fn(), h, device=self.device)
         return transform(mesh, self.to_world)
 
     def render(

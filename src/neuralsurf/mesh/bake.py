@@ -14,14 +14,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.mesh.decimate import decimate
 from neuralsurf.mesh.extract import Mesh, crop_to_sphere, extract_mesh, transform
 from neuralsurf.mesh.texture import (
     Cameras,
-    RadianceFn,
     TexturedMesh,
     ViewMode,
     bake_texture,
@@ -37,17 +35,6 @@ if TYPE_CHECKING:
 # Measured on Spot (bench/texture.py, 100k faces, 2048^2): "cameras" and "normal" score the
 # same within 0.01 dB at the 20 test views, and "normal" textures 13 % faster (54 vs 63 s).
 DEFAULT_VIEW: ViewMode = "normal"
-
-
-def radiance_fn(run: Run) -> RadianceFn:
-    """The run's colour network at points, normals and view directions (mean appearance)."""
-    state = run.field_state()
-
-    def radiance(x: torch.Tensor, normal: torch.Tensor, view_dir: torch.Tensor) -> torch.Tensor:
-        _, feature = run.model.sdf(x, state.level_mask)
-        return run.model.color(x, normal, view_dir, feature, None)
-
-    return radiance
 
 
 def training_cameras(run: Run) -> Cameras:
@@ -93,7 +80,7 @@ def texture(
     textured = bake_texture(
         local,
         run.sdf_fn(),
-        radiance_fn(run),
+        run.radiance_fn(),
         size,
         h=run.field_state().eps,
         view=view,
@@ -111,7 +98,7 @@ def colorize(run: Run, mesh: Mesh, target_faces: int | None = None) -> Mesh:
     if target_faces is not None:
         local = decimate(local, target_faces)
     h = run.field_state().eps
-    local = vertex_colors(local, run.sdf_fn(), radiance_fn(run), h, device=run.device)
+    local = vertex_colors(local, run.sdf_fn(), run.radiance_fn(), h, device=run.device)
     return transform(local, run.to_world)
 
 

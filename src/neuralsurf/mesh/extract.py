@@ -27,7 +27,6 @@ from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
-ColorFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor | np.ndarray]
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 CHUNK = 1 << 18
@@ -141,49 +140,6 @@ def _compact(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None)
     return Mesh(vertices[used], remap[faces], None if colors is None else colors[used])
 
 
-def sdf_normals(
-    sdf_fn: SdfFn,
-    points: np.ndarray,
-    h: float,
-    device: torch.device | str = "cpu",
-    chunks: Chunks | None = None,
-) -> np.ndarray:
-    """Unit SDF gradients at points (P, 3) by central differences with step h: (P, 3)."""
-    chunks = chunks or Chunks(CHUNK, "points")
-    offsets = np.concatenate([np.eye(3), -np.eye(3)]) * h
-    grad = np.empty((len(points), 3))
-    step = max(1, CHUNK // 6)
-    for s in range(0, len(points), step):
-        p = points[s : s + step]
-        probe = (p[:, None, :] + offsets[None]).reshape(-1, 3).astype(np.float32)
-        v = _evaluate(sdf_fn, probe, torch.device(device), chunks).reshape(-1, 6)
-        grad[s : s + len(p)] = (v[:, :3] - v[:, 3:]) / (2 * h)
-    norm = np.linalg.norm(grad, axis=1, keepdims=True)
-    return grad / np.maximum(norm, 1e-12)
-
-
-def _colors(
-    color_fn: ColorFn,
-    sdf_fn: SdfFn,
-    vertices: np.ndarray,
-    h: float,
-    device: torch.device,
-    chunks: Chunks,
-) -> np.ndarray:
-    normals = sdf_normals(sdf_fn, vertices, h, device, chunks)
-
-    def chunk(start: int, stop: int) -> np.ndarray:
-        p = torch.from_numpy(vertices[start:stop].astype(np.float32)).to(device)
-        n = torch.from_numpy(normals[start:stop].astype(np.float32)).to(device)
-        c = color_fn(p, n)
-        c = c.detach().float().cpu().numpy() if isinstance(c, torch.Tensor) else np.asarray(c)
-        return np.round(np.clip(c.reshape(-1, 3), 0, 1) * 255).astype(np.uint8)
-
-    with torch.no_grad():
-        parts = chunks.map(chunk, len(vertices))
-    return np.concatenate(parts) if parts else np.zeros((0, 3), np.uint8)
-
-
 SKIP = np.zeros(0)  # _narrow_band's answer for a block the surface cannot cross
 PROBE_STRIDE = 4
 """Samples between the narrow band's probes. A trained SDF flattens away from the surface (on
@@ -258,7 +214,6 @@ def extract_mesh(
     bounds: Bounds,
     resolution: int,
     block: int = 128,
-    color_fn: ColorFn | None = None,
     level: float = 0.0,
     progress: bool = True,
     device: torch.device | str = "cpu",
@@ -272,10 +227,8 @@ def extract_mesh(
     (fewer after a GPU out-of-memory error: the chunk halves and is retried, see
     :class:`~neuralsurf.chunks.Chunks`).
     bounds: ((xmin, ymin, zmin), (xmax, ymax, zmax)); resolution: samples per axis of the whole
-    grid; block: cells per axis of one marching-cubes block. color_fn(points (P, 3), normals
-    (P, 3)) -> (P, 3) in [0, 1] gives vertex colours; the normals are unit SDF gradients by
-    central differences with a step of half a grid cell (what a neural colour network is
-    conditioned on, rather than the faceted mesh normals).
+    grid; block: cells per axis of one marching-cubes block. (Vertex colours, from a colour
+    network: :func:`neuralsurf.mesh.texture.vertex_colors`.)
 
     Memory: O((block + 1)**3) floats for one block's samples and values, plus the output mesh
     (O(surface cells), kept as vertex keys and positions until welding); never
@@ -338,10 +291,6 @@ def extract_mesh(
         keys, pos, faces = ([x for part in parts for x in part[i]] for i in range(3))
     mesh = _weld(keys, pos, faces)
     mesh.vertices = lo + mesh.vertices * step
-    if color_fn is not None:
-        mesh.colors = _colors(
-            color_fn, sdf_fn, mesh.vertices, 0.5 * float(step.min()), device, chunks
-        )
     return mesh
 
 

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.mesh.extract import Mesh, sdf_normals, transform
+from neuralsurf.mesh.extract import Mesh, transform
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
 RadianceFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -408,7 +408,7 @@ def bake_texture(
         case "normal":
             pass
         case "cameras":
-            normals = sdf_normals(sdf_fn, mesh.vertices, h, device)
+            normals = vertex_normals(sdf_fn, mesh.vertices, h, device)
             vertex_dirs = camera_view_dirs(mesh.vertices, mesh.faces, normals, cameras)[vmap]
         case _:
             raise ValueError(f"unknown view mode {view!r}")
@@ -437,6 +437,21 @@ def bake_texture(
     texture = fill_empty(texture, filled)
     out_uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1)
     return TexturedMesh(vertices, faces, out_uv, texture)
+
+
+def vertex_normals(
+    sdf_fn: SdfFn, vertices: np.ndarray, h: float, device: torch.device | str = "cpu"
+) -> np.ndarray:
+    """Unit SDF gradients (V, 3) float64 at vertices (V, 3), as texels get them
+    (:func:`project_and_normal` without the projection)."""
+    chunks = Chunks(CHUNK, "points")
+
+    def chunk(start: int, stop: int) -> np.ndarray:
+        x = torch.from_numpy(vertices[start:stop].astype(np.float32)).to(torch.device(device))
+        return project_and_normal(sdf_fn, x, h, steps=0)[1].cpu().numpy()
+
+    with torch.no_grad():
+        return np.concatenate(chunks.map(chunk, len(vertices))).astype(np.float64)
 
 
 def vertex_colors(
