@@ -59,7 +59,7 @@ def centre_errors(sfm: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, S
 def model_centres(model_dir: Path) -> dict[str, np.ndarray]:
     """Image stem -> camera centre (3,) of a COLMAP model (e.g. a processed ``DATA/sparse/0``)."""
     model = colmap.read_model(model_dir)
-    return {Path(im.name).stem: im.c2w()[:3, 3] for im in model.images.values()}
+    return {Path(im.name).stem: colmap.c2w(im)[:3, 3] for im in colmap.registered(model)}
 
 
 def capture_centres(cap: Capture) -> dict[str, np.ndarray]:

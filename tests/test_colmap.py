@@ -198,29 +198,14 @@ def test_binary_and_text_models_load_identically(tmp_path: Path, legacy: bool) -
     assert (bin_ / "sparse/0/images.bin").is_file() and not (bin_ / "sparse/0/images.txt").exists()
     assert (bin_ / "sparse/0/rigs.bin").exists() != legacy
 
-    a, b = colmap.read_model(txt / "sparse/0"), colmap.read_model(bin_ / "sparse/0")
-    for m in (a, b):
-        assert m.cameras.keys() == {1} and m.images.keys() == {1, 2, 3, 4}
-        assert (m.cameras[1].model, m.cameras[1].width, m.cameras[1].height) == ("OPENCV", W, H)
-        np.testing.assert_array_equal(m.cameras[1].params, model.cameras[1].params)
-        for i in range(4):
-            got, want = m.images[4 - i], model.images[4 - i]
-            assert (got.name, got.camera_id) == (f"{i:03d}.png", 1)
-            np.testing.assert_allclose(got.c2w(), c2w[i], atol=1e-12)
-            np.testing.assert_array_equal(got.xys, [p.xy for p in want.points2D])
-            np.testing.assert_array_equal(got.point3d_ids, [*range(1, 21), -1])
-        assert sorted(m.points.ids) == sorted(model.points3D) == list(range(1, 21))
-        for i, point_id in enumerate(m.points.ids.tolist()):
-            point = model.points3D[point_id]
-            np.testing.assert_array_equal(m.points.xyz[i], point.xyz)
-            np.testing.assert_array_equal(m.points.rgb[i], point.color)
-            track = sorted(map(tuple, m.points.tracks[i].tolist()))
-            assert track == [(image_id, point_id - 1) for image_id in (1, 2, 3, 4)]
-    for key in a.images:
-        for field in ("qvec", "tvec", "xys", "point3d_ids"):
-            np.testing.assert_array_equal(
-                getattr(a.images[key], field), getattr(b.images[key], field)
-            )
+    for m in (colmap.read_model(txt / "sparse/0"), colmap.read_model(bin_ / "sparse/0")):
+        images = colmap.registered(m)
+        assert [im.name for im in images] == [f"{i:03d}.png" for i in range(4)]
+        for i, im in enumerate(images):
+            np.testing.assert_allclose(colmap.c2w(im), c2w[i], atol=1e-12)
+        np.testing.assert_array_equal(
+            colmap.points_xyz(m), [model.points3D[i].xyz for i in m.points3D]
+        )
 
     ca, cb = colmap.load(txt), colmap.load(bin_)
     assert ca.names == cb.names and ca.source == "sparse/0/images.txt"

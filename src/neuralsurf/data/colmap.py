@@ -37,7 +37,6 @@ import re
 import struct
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -64,62 +63,24 @@ NUM_PARAMS = {
 }
 
 
-@dataclass
-class ColmapCamera:
-    """One entry of ``cameras.bin``/``.txt``."""
-
-    id: int
-    model: str  # COLMAP model name, e.g. "PINHOLE"
-    width: int
-    height: int
-    params: np.ndarray  # (P,) float64 in COLMAP's order for the model
+def registered(model: pycolmap.Reconstruction) -> list[pycolmap.Image]:
+    """The images COLMAP posed (registered), sorted by name."""
+    return sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.name)
 
 
-@dataclass
-class ColmapImage:
-    """One registered image of ``images.bin``/``.txt``: a world-to-camera pose and keypoints."""
-
-    id: int
-    qvec: np.ndarray  # (4,) w x y z, rotation world -> camera
-    tvec: np.ndarray  # (3,) translation world -> camera
-    camera_id: int
-    name: str  # path relative to the images folder
-    xys: np.ndarray  # (K, 2) float64 keypoint pixel coordinates
-    point3d_ids: np.ndarray  # (K,) int64, -1 where the keypoint is not triangulated
-
-    def c2w(self) -> np.ndarray:
-        """(4, 4) camera-to-world, OpenCV axes."""
-        r = qvec_to_rotmat(self.qvec)
-        m = np.eye(4)
-        m[:3, :3] = r.T
-        m[:3, 3] = -r.T @ self.tvec
-        return m
+def c2w(image: pycolmap.Image) -> np.ndarray:
+    """(4, 4) camera-to-world, OpenCV axes, of a registered image (COLMAP stores the inverse)."""
+    pose = image.cam_from_world()
+    r = Rotation.from_quat(pose.rotation.quat).as_matrix()  # normalised first; x y z w
+    m = np.eye(4)
+    m[:3, :3] = r.T
+    m[:3, 3] = -r.T @ np.array(pose.translation, np.float64)
+    return m
 
 
-@dataclass
-class ColmapPoints:
-    """``points3D.bin``/``.txt`` as columns (M points)."""
-
-    ids: np.ndarray  # (M,) int64
-    xyz: np.ndarray  # (M, 3) float64
-    rgb: np.ndarray  # (M, 3) uint8
-    error: np.ndarray  # (M,) float64 reprojection error in pixels
-    tracks: list[np.ndarray]  # M arrays (T, 2) int32 of (image_id, point2d_idx)
-
-
-@dataclass
-class ColmapModel:
-    """A whole sparse model, keyed by COLMAP's ids."""
-
-    cameras: dict[int, ColmapCamera]
-    images: dict[int, ColmapImage]
-    points: ColmapPoints
-
-
-def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a quaternion (w, x, y, z); the quaternion is normalised first."""
-    w, x, y, z = np.asarray(qvec, np.float64)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+def points_xyz(model: pycolmap.Reconstruction) -> np.ndarray:
+    """The SfM points (M, 3) float64, in ``model.points3D`` order."""
+    return np.array([p.xyz for p in model.points3D.values()], np.float64).reshape(-1, 3)
 
 
 # --- finding the model ------------------------------------------------------------------------
@@ -347,55 +308,7 @@ def _traced(folder: Path, ext: str, present: Sequence[str], exc: Exception) -> N
     return NeuralsurfError(f"{where(path)}: COLMAP cannot read it: {_reason(exc, name)}")
 
 
-def _model_of(reconstruction: pycolmap.Reconstruction, images_file: Path) -> ColmapModel:
-    cameras = {
-        cam_id: ColmapCamera(
-            cam_id, cam.model.name, cam.width, cam.height, np.array(cam.params, np.float64)
-        )
-        for cam_id, cam in reconstruction.cameras.items()
-    }
-    images = {}
-    for image_id, im in reconstruction.images.items():
-        if not im.has_pose:
-            continue  # an image COLMAP could not register
-        try:
-            name = im.name
-        except UnicodeDecodeError:
-            raise NeuralsurfError(
-                f"{where(images_file)}: the name of image {image_id} is not valid UTF-8"
-            ) from None
-        pose = im.cam_from_world()
-        x, y, z, w = pose.rotation.quat
-        points = im.points2D
-        images[image_id] = ColmapImage(
-            id=image_id,
-            qvec=np.array([w, x, y, z]),
-            tvec=np.array(pose.translation, np.float64),
-            camera_id=im.camera_id,
-            name=name,
-            xys=np.array([p.xy for p in points], np.float64).reshape(-1, 2),
-            # COLMAP's invalid id is the largest uint64, which is -1 as an int64.
-            point3d_ids=np.array([p.point3D_id for p in points], np.uint64).astype(np.int64),
-        )
-    ids, xyz, rgb, err, tracks = [], [], [], [], []
-    for point_id, point in reconstruction.points3D.items():
-        ids.append(point_id)
-        xyz.append(point.xyz)
-        rgb.append(point.color)
-        err.append(point.error)
-        track = [(e.image_id, e.point2D_idx) for e in point.track.elements]
-        tracks.append(np.array(track, np.int32).reshape(-1, 2))
-    points = ColmapPoints(
-        np.array(ids, np.int64),
-        np.array(xyz, np.float64).reshape(-1, 3),
-        np.array(rgb, np.uint8).reshape(-1, 3),
-        np.array(err, np.float64),
-        tracks,
-    )
-    return ColmapModel(cameras, images, points)
-
-
-def read_model(folder: Path) -> ColmapModel:
+def read_model(folder: Path) -> pycolmap.Reconstruction:
     """Read the model in ``folder`` (binary preferred); points3D may be missing (no points)."""
     ext = _model_ext(folder)
     if ext is None:
@@ -417,17 +330,28 @@ def read_model(folder: Path) -> ColmapModel:
         reconstruction = _read(folder, ext, present)
     except _PYCOLMAP_ERRORS as exc:
         raise _traced(folder, ext, present, exc) from None
-    return _model_of(reconstruction, folder / f"images{ext}")
+    images_file = folder / f"images{ext}"
+    for image_id, im in reconstruction.images.items():
+        if not im.has_pose:
+            continue  # an image COLMAP could not register: never used
+        try:
+            _ = im.name  # pycolmap decodes it on access
+        except UnicodeDecodeError:
+            raise NeuralsurfError(
+                f"{where(images_file)}: the name of image {image_id} is not valid UTF-8"
+            ) from None
+    return reconstruction
 
 
 # --- converting -------------------------------------------------------------------------------
 
 
-def camera_intrinsics(camera: ColmapCamera, source: str) -> tuple[np.ndarray, np.ndarray]:
+def camera_intrinsics(camera: pycolmap.Camera, source: str) -> tuple[np.ndarray, np.ndarray]:
     """K (3, 3) and distortion (6,) ``k1 k2 k3 k4 p1 p2`` of a camera (see the module table)."""
     p = [float(v) for v in camera.params]
     p1 = p2 = 0.0
-    match camera.model:
+    model = camera.model.name
+    match model:
         case "SIMPLE_PINHOLE" | "SIMPLE_RADIAL" | "RADIAL":
             fx = fy = p[0]
             cx, cy = p[1:3]
@@ -437,13 +361,13 @@ def camera_intrinsics(camera: ColmapCamera, source: str) -> tuple[np.ndarray, np
             k1, k2, p1, p2 = (p[4:] + [0.0] * 4)[:4]
         case _:
             raise NeuralsurfError(
-                f"{where(source)}: camera {camera.id} uses the {camera.model} model, which "
+                f"{where(source)}: camera {camera.camera_id} uses the {model} model, which "
                 f"neuralsurf does not support (supported: {', '.join(SUPPORTED)}); "
                 "'colmap image_undistorter' turns the images into PINHOLE ones"
             )
     if not np.all(np.isfinite(p)) or fx <= 0 or fy <= 0:
         raise NeuralsurfError(
-            f"{where(source)}: camera {camera.id} ({camera.model}) needs finite parameters "
+            f"{where(source)}: camera {camera.camera_id} ({model}) needs finite parameters "
             f"and a positive focal length, got {p}"
         )
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -473,7 +397,8 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
     cameras_file = _relative(model_dir / f"cameras{ext}", path)
     images_file = _relative(model_dir / f"images{ext}", path)
     model = read_model(model_dir)
-    if not model.images:
+    images = registered(model)
+    if not images:
         raise NeuralsurfError(f"{where(images_file)}: the model has no registered images")
 
     notes = []
@@ -484,35 +409,35 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
                 f"{model_dir.parent.name}/ holds {len(others) + 1} models; using "
                 f"{model_dir.name}/ (the others: {', '.join(sorted(d.name for d in others))})"
             )
-    if len(model.points.ids) == 0:
+    if model.num_points3D() == 0:
         notes.append(f"{where(model_dir)}: the model has no 3D points")
 
-    images = sorted(model.images.values(), key=lambda im: im.name)
     intrinsics: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     Ks, c2ws, dists, paths, labels = [], [], [], [], []
     sizes: dict[tuple[int, int], int] = {}
     for im in images:
         label = f"image '{im.name}' of {Path(images_file).name}"
-        cam = model.cameras.get(im.camera_id)
-        if cam is None:
+        if im.camera_id not in model.cameras:
             raise NeuralsurfError(
                 f"{where(images_file)}: {label} uses camera {im.camera_id}, which "
                 f"{cameras_file} does not have"
             )
-        if cam.id not in intrinsics:
-            intrinsics[cam.id] = camera_intrinsics(cam, cameras_file)
-        sizes.setdefault((cam.width, cam.height), cam.id)
-        if not np.all(np.isfinite(im.qvec)) or np.linalg.norm(im.qvec) < 1e-12:
+        cam = model.cameras[im.camera_id]
+        if cam.camera_id not in intrinsics:
+            intrinsics[cam.camera_id] = camera_intrinsics(cam, cameras_file)
+        sizes.setdefault((cam.width, cam.height), cam.camera_id)
+        qvec = np.roll(im.cam_from_world().rotation.quat, 1)  # w x y z, as the file has it
+        if not np.all(np.isfinite(qvec)) or np.linalg.norm(qvec) < 1e-12:
             raise NeuralsurfError(
-                f"{where(images_file)}: {label} has an invalid rotation qvec {im.qvec.tolist()}"
+                f"{where(images_file)}: {label} has an invalid rotation qvec {qvec.tolist()}"
             )
         image_path = image_root / im.name
         if not image_path.is_file():
             raise NeuralsurfError(f"{label}: no such file {where(image_path)}")
-        K, dist = intrinsics[cam.id]
+        K, dist = intrinsics[cam.camera_id]
         Ks.append(K)
         dists.append(dist)
-        c2ws.append(im.c2w())
+        c2ws.append(c2w(im))
         paths.append(image_path)
         labels.append(label)
     if len(sizes) > 1:
@@ -522,7 +447,7 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
         )
     ((width, height),) = sizes
     dist = np.stack(dists)
-    points = model.points.xyz if len(model.points.ids) else None
+    points = points_xyz(model) if model.num_points3D() else None
     return Capture(
         format="colmap",
         root=path,

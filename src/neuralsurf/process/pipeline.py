@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import pycolmap
 from PIL import Image
 from tqdm import tqdm
 
@@ -246,38 +247,37 @@ def write_masks(masks: list[Path], frames: frames_io.Frames, out: Path) -> None:
         image.save(out / name)
 
 
-def views_of(model: colmap.ColmapModel, masks: dict[str, np.ndarray] | None) -> Views:
+def views_of(model: pycolmap.Reconstruction, masks: dict[str, np.ndarray] | None) -> Views:
     """Cameras and points of an undistorted model; ``in_mask`` from the masks by name."""
-    images = sorted(model.images.values(), key=lambda im: im.name)
+    images = colmap.registered(model)
     camera = model.cameras[images[0].camera_id]
     K, _ = colmap.camera_intrinsics(camera, "sparse/0/cameras.bin")
     in_mask = None
     if masks is not None:
-        by_id = {im.id: im for im in images}
-        in_mask = np.zeros(len(model.points.ids), bool)
-        for k, track in enumerate(model.points.tracks):
+        in_mask = np.zeros(model.num_points3D(), bool)
+        for k, point in enumerate(model.points3D.values()):
             hits = []
-            for image_id, idx in track:
-                im = by_id[int(image_id)]
+            for e in point.track.elements:
+                im = model.images[e.image_id]
                 m = masks[im.name]
-                x, y = (int(v) for v in np.floor(im.xys[idx]))
+                x, y = (int(v) for v in np.floor(im.points2D[e.point2D_idx].xy))
                 hits.append(0 <= y < m.shape[0] and 0 <= x < m.shape[1] and m[y, x])
             in_mask[k] = bool(hits) and np.mean(hits) > 0.5
     return Views(
-        c2w=np.stack([im.c2w() for im in images]),
+        c2w=np.stack([colmap.c2w(im) for im in images]),
         K=np.repeat(K[None], len(images), 0),
         width=camera.width,
         height=camera.height,
-        points=model.points.xyz,
+        points=colmap.points_xyz(model),
         in_mask=in_mask,
     )
 
 
 def transforms_json(
-    model: colmap.ColmapModel, sphere: Normalization, scene: SceneType, image_dir: str
+    model: pycolmap.Reconstruction, sphere: Normalization, scene: SceneType, image_dir: str
 ) -> dict:
     """The model as an instant-NGP ``transforms.json`` (OpenGL camera-to-world)."""
-    images = sorted(model.images.values(), key=lambda im: im.name)
+    images = colmap.registered(model)
     camera = model.cameras[images[0].camera_id]
     K, _ = colmap.camera_intrinsics(camera, "sparse/0/cameras.bin")
     return {
@@ -295,7 +295,7 @@ def transforms_json(
         "frames": [
             {
                 "file_path": f"{image_dir}/{im.name}",
-                "transform_matrix": opengl_to_opencv(im.c2w()).tolist(),
+                "transform_matrix": opengl_to_opencv(colmap.c2w(im)).tolist(),
             }
             for im in images
         ],
@@ -425,7 +425,7 @@ def _write_output(
 ) -> ProcessResult:
     undistorted = work / "undistorted"
     model = colmap.read_model(undistorted / "sparse")
-    names = sorted(im.name for im in model.images.values())
+    names = [im.name for im in colmap.registered(model)]
     masks = None
     if options.masks is not None:
         masks = {
