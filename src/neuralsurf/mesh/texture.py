@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 import torch
 import xatlas
+from scipy.ndimage import map_coordinates
 from tqdm import tqdm
 
 from neuralsurf.chunks import Chunks
@@ -213,10 +214,6 @@ def rasterize(
     )
 
 
-def _evaluate(fn: SdfFn, x: torch.Tensor) -> torch.Tensor:
-    return fn(x).reshape(-1).float()
-
-
 def project_and_normal(
     sdf_fn: SdfFn, points: torch.Tensor, h: float, steps: int = 1
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -227,7 +224,7 @@ def project_and_normal(
     taps = torch.from_numpy(TETRA).to(points) * h
 
     def value_and_gradient(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        v = _evaluate(sdf_fn, (x[:, None, :] + taps[None]).reshape(-1, 3)).reshape(-1, 4)
+        v = sdf_fn((x[:, None, :] + taps[None]).reshape(-1, 3)).reshape(-1, 4).float()
         grad = (v[:, :, None] * taps[None]).sum(1) * (3.0 / (4.0 * h * h))
         return v.mean(1), grad
 
@@ -494,13 +491,5 @@ def _bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     s_h, s_w = texture.shape[:2]
     x = np.clip(uv[:, 0] * s_w - 0.5, 0, s_w - 1)
     y = np.clip((1.0 - uv[:, 1]) * s_h - 0.5, 0, s_h - 1)
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    x1, y1 = np.minimum(x0 + 1, s_w - 1), np.minimum(y0 + 1, s_h - 1)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-
-    def t(yy: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        return texture[yy, xx].astype(np.float32) / 255.0
-
-    top = t(y0, x0) * (1 - fx) + t(y0, x1) * fx
-    bottom = t(y1, x0) * (1 - fx) + t(y1, x1) * fx
-    return top * (1 - fy) + bottom * fy
+    taps = [map_coordinates(texture[..., c], [y, x], output=np.float64, order=1) for c in range(3)]
+    return np.stack(taps, 1) / 255.0
