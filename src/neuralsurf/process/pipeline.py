@@ -274,30 +274,26 @@ def views_of(model: pycolmap.Reconstruction, masks: dict[str, np.ndarray] | None
 
 
 def transforms_json(
-    model: pycolmap.Reconstruction, sphere: Normalization, scene: SceneType, image_dir: str
+    views: Views, names: list[str], sphere: Normalization, scene: SceneType, image_dir: str
 ) -> dict:
-    """The model as an instant-NGP ``transforms.json`` (OpenGL camera-to-world)."""
-    images = colmap.registered(model)
-    camera = model.cameras[images[0].camera_id]
-    K, _ = colmap.camera_intrinsics(camera, "sparse/0/cameras.bin")
+    """The views (of the images ``names``) as an instant-NGP ``transforms.json`` (OpenGL
+    camera-to-world)."""
+    K = views.K[0]
     return {
         "camera_model": "PINHOLE",
         "fl_x": K[0, 0],
         "fl_y": K[1, 1],
         "cx": K[0, 2],
         "cy": K[1, 2],
-        "w": camera.width,
-        "h": camera.height,
+        "w": views.width,
+        "h": views.height,
         "scene_type": scene,
         "sphere_center": sphere.center.tolist(),
         "sphere_radius": sphere.radius,
         "sphere_rule": sphere.detail,
         "frames": [
-            {
-                "file_path": f"{image_dir}/{im.name}",
-                "transform_matrix": opengl_to_opencv(colmap.c2w(im)).tolist(),
-            }
-            for im in images
+            {"file_path": f"{image_dir}/{name}", "transform_matrix": opengl_to_opencv(m).tolist()}
+            for name, m in zip(names, views.c2w, strict=True)
         ],
     }
 
@@ -452,7 +448,7 @@ def _write_output(
     for file in MODEL_FILES:
         if (undistorted / "sparse" / file).is_file():
             os.replace(undistorted / "sparse" / file, sparse / file)
-    data = transforms_json(model, sphere, scene, "images")
+    data = transforms_json(views, names, sphere, scene, "images")
     atomic_write_text(partial / "transforms.json", json.dumps(data, indent=1) + "\n")
     write_preview(
         partial / "preview.png",

@@ -9,7 +9,6 @@ green inside the sphere and red outside, so a sphere that cuts the subject shows
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -17,9 +16,9 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from neuralsurf.atomic import atomic_write
 from neuralsurf.data.cameras import project
 from neuralsurf.data.capture import Normalization
+from neuralsurf.render.files import save_png
 
 TILE_WIDTH = 480
 OUTLINE = (255, 220, 0)
@@ -111,6 +110,4 @@ def write_preview(
     sheet = Image.new("RGB", (cols * TILE_WIDTH, rows * h))
     for k, t in enumerate(tiles):
         sheet.paste(t, ((k % cols) * TILE_WIDTH, (k // cols) * h))
-    buf = io.BytesIO()
-    sheet.save(buf, format="PNG")
-    atomic_write(path, buf.getvalue())
+    save_png(np.asarray(sheet), path)
