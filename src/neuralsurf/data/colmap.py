@@ -374,13 +374,6 @@ def camera_intrinsics(camera: pycolmap.Camera, source: str) -> tuple[np.ndarray,
     return K, np.array([k1, k2, 0.0, 0.0, p1, p2])
 
 
-def _relative(p: Path, root: Path) -> str:
-    try:
-        return str(p.relative_to(root))
-    except ValueError:
-        return str(p)
-
-
 def load(path: Path, images_dir: Path | None = None) -> Capture:
     """Load a COLMAP project folder or model folder; images sorted by name."""
     path = Path(path)
@@ -394,8 +387,9 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
     if not image_root.is_dir():
         raise NeuralsurfError(f"{where(image_root)}: the images folder does not exist")
     ext = _model_ext(model_dir)
-    cameras_file = _relative(model_dir / f"cameras{ext}", path)
-    images_file = _relative(model_dir / f"images{ext}", path)
+    # find_model's folder is ``path`` or below it.
+    cameras_file = str((model_dir / f"cameras{ext}").relative_to(path))
+    images_file = str((model_dir / f"images{ext}").relative_to(path))
     model = read_model(model_dir)
     images = registered(model)
     if not images:

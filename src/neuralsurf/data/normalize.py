@@ -30,6 +30,12 @@ def closest_point_to_axes(c2w: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
+def points_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """The ``points`` rule's sphere of points (M, 3): median centre, 95th-percentile radius."""
+    center = np.median(points, axis=0)
+    return center, float(np.percentile(np.linalg.norm(points - center, axis=1), 95))
+
+
 def visible_radius(c2w: np.ndarray, K: np.ndarray, width: int, height: int, center) -> np.ndarray:
     """Per camera, the radius of the largest sphere at ``center`` it sees whole (<=0: not seen)."""
     out = np.empty(len(c2w))
@@ -88,9 +94,7 @@ def _estimate(capture: Capture) -> Normalization:
             r = float(np.min(positive))
             detail = f"optical axes converge; sphere seen whole by {seen:.0%} of the cameras"
         return Normalization.sphere(center, r, "cameras", detail)
-    pts = capture.points
-    c = np.median(pts, axis=0)
-    r = float(np.percentile(np.linalg.norm(pts - c, axis=1), 95))
+    c, r = points_sphere(capture.points)
     return Normalization.sphere(
-        c, r, "points", f"median of {len(pts)} SfM points, 95th-percentile radius"
+        c, r, "points", f"median of {len(capture.points)} SfM points, 95th-percentile radius"
     )

@@ -33,7 +33,7 @@ from typing import Literal
 import numpy as np
 
 from neuralsurf.data.capture import Normalization
-from neuralsurf.data.normalize import closest_point_to_axes
+from neuralsurf.data.normalize import closest_point_to_axes, points_sphere
 from neuralsurf.errors import NeuralsurfError
 
 SceneType = Literal["object", "indoor", "outdoor"]
@@ -66,11 +66,6 @@ def in_frame(points: np.ndarray, views: Views) -> np.ndarray:
     return (z > 0) & (u >= 0) & (u < views.width) & (v >= 0) & (v < views.height)
 
 
-def _points_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
-    center = np.median(points, axis=0)
-    return center, float(np.percentile(np.linalg.norm(points - center, axis=1), 95))
-
-
 def object_sphere(views: Views) -> Normalization:
     if views.in_mask is not None:
         chosen, which = views.in_mask, "observed inside the masks"
@@ -81,7 +76,7 @@ def object_sphere(views: Views) -> Normalization:
             f"only {int(chosen.sum())} SfM points are {which}: too few to place an object "
             "sphere; pass --scene outdoor or indoor, or --center and --radius to 'fit'"
         )
-    center, radius = _points_sphere(views.points[chosen])
+    center, radius = points_sphere(views.points[chosen])
     radius *= MARGIN
     detail = (
         f"median of the {int(chosen.sum())} SfM points {which}, 95th-percentile radius x {MARGIN}"
@@ -114,7 +109,7 @@ def outdoor_sphere(views: Views) -> Normalization:
 
 
 def indoor_sphere(views: Views) -> Normalization:
-    center, radius = _points_sphere(views.points)
+    center, radius = points_sphere(views.points)
     farthest = float(np.linalg.norm(views.c2w[:, :3, 3] - center, axis=1).max())
     return Normalization.sphere(
         center,
