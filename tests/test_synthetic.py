@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from neuralsurf import NeuralsurfError, load_scene
 from neuralsurf.data import synthetic
 from neuralsurf.data.cameras import project
+from neuralsurf.mesh import extract_mesh
 
 NAMES = ["sphere", "torus", "thin"]
 
@@ -131,7 +132,8 @@ def test_gt_mesh_lies_on_the_surface_and_sdf_is_exact_outside(name):
     geometry = synthetic.shape(name)
     resolution = 128
     voxel = 2.0 / (resolution - 1)
-    vertices, faces = geometry.gt_mesh(resolution)
+    gt = extract_mesh(geometry.sdf, ((-1.0,) * 3, (1.0,) * 3), resolution, progress=False)
+    vertices, faces = gt.vertices, gt.faces
     assert vertices.dtype == np.float64 and vertices.shape[1] == 3
     assert faces.dtype == np.int64 and faces.shape[1] == 3 and faces.max() < len(vertices)
     assert np.abs(geometry.sdf(torch.from_numpy(vertices)).numpy()).max() < voxel
@@ -148,7 +150,8 @@ def test_gt_mesh_lies_on_the_surface_and_sdf_is_exact_outside(name):
 
 
 def test_sphere_gt_mesh_volume():
-    vertices, faces = synthetic.shape("sphere").gt_mesh(96)
+    gt = extract_mesh(synthetic.shape("sphere").sdf, ((-1.0,) * 3, (1.0,) * 3), 96, progress=False)
+    vertices, faces = gt.vertices, gt.faces
     volume = trimesh.Trimesh(vertices, faces, process=False).volume
     assert volume == pytest.approx(4 / 3 * np.pi * 0.5**3, rel=0.01)
 

@@ -15,7 +15,7 @@ from neuralsurf.data.spec import DataSpec
 from neuralsurf.data.synthetic import shape as synthetic_shape
 from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.lock import folder_lock
-from neuralsurf.mesh import Mesh, save_mesh
+from neuralsurf.mesh import extract_mesh, save_mesh
 from neuralsurf.report import write_report
 from neuralsurf.run import open_run
 from neuralsurf.settings.config import apply_overrides, check_length
@@ -76,8 +76,9 @@ def _demo(args: argparse.Namespace, cfg, run_dir: Path) -> int:
         progress=not args.quiet,
     )
     save_mesh(mesh, run_dir / "mesh.ply")
-    v, f = synthetic_shape(args.shape).gt_mesh(256)
-    metrics = evaluate_geometry(mesh, Mesh(v, f, None), tau=0.01, samples=100_000)
+    exact = synthetic_shape(args.shape).sdf
+    gt = extract_mesh(exact, ((-1.0,) * 3, (1.0,) * 3), 256, progress=False)
+    metrics = evaluate_geometry(mesh, gt, tau=0.01, samples=100_000)
     result = metrics.as_dict()
     atomic_write_text(run_dir / "metrics_geometry.json", json.dumps(result, indent=2))
     report = write_report(run_dir)

@@ -24,7 +24,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import mcubes
 import numpy as np
 import torch
 
@@ -48,23 +47,6 @@ class SyntheticShape:
     description: str
     sdf: PointFunction  # (P, 3) -> (P,), negative inside, |grad| = 1 away from creases
     color: PointFunction  # (P, 3) -> (P, 3) albedo in [0, 1]
-
-    def gt_mesh(self, resolution: int = 256, bound: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Marching cubes of the SDF on a dense grid over ``[-bound, bound]^3``.
-
-        Returns vertices (V, 3) float64 and faces (F, 3) int64, outward-facing. Vertices lie
-        on the surface to within a small fraction of a voxel (``2 * bound / (resolution - 1)``).
-        """
-        axis = torch.linspace(-bound, bound, resolution, dtype=torch.float64)
-        yz = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
-        volume = np.empty((resolution,) * 3, dtype=np.float64)
-        for i, x in enumerate(axis):  # one x-slab at a time keeps memory at O(resolution^2)
-            slab = torch.cat([x.expand(len(yz), 1), yz], -1)
-            volume[i] = self.sdf(slab).reshape(resolution, resolution).numpy()
-        # PyMCubes orients faces outwards for a field that is positive inside.
-        vertices, faces = mcubes.marching_cubes(-volume, 0.0)
-        vertices = vertices * (2 * bound / (resolution - 1)) - bound
-        return vertices, faces.astype(np.int64)
 
 
 def _rotation(rx: float, rz: float) -> torch.Tensor:
