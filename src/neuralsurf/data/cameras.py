@@ -22,6 +22,16 @@ import torch
 from neuralsurf.errors import NeuralsurfError
 
 
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) camera-to-world rotations of cameras at ``eye`` (..., 3) looking at
+    ``target``, OpenCV axes: x right, y down, z forward, image up (-y) the projection of ``up``."""
+    forward = target - eye
+    forward = forward / np.linalg.norm(forward, axis=-1, keepdims=True)
+    right = np.cross(forward, up)
+    right = right / np.linalg.norm(right, axis=-1, keepdims=True)
+    return np.stack([right, np.cross(forward, right), forward], -1)
+
+
 def distort(xy: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
     """Apply distortion to normalised coordinates. xy: (..., 2), dist: (..., 6) -> (..., 2)."""
     x, y = xy[..., 0], xy[..., 1]

@@ -19,6 +19,8 @@ import numpy as np
 from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.errors import NeuralsurfError
 
+CAMERA_CLEARANCE = 0.9  # a sphere stays inside this fraction of the nearest camera's distance
+
 
 def closest_point_to_axes(c2w: np.ndarray) -> np.ndarray:
     """Least-squares point closest to the optical axes (z column) of (N, 4, 4) cameras."""

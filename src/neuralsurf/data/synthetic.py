@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralsurf.data.cameras import camera_rays
+from neuralsurf.data.cameras import camera_rays, look_at
 from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.errors import NeuralsurfError
 
@@ -203,12 +203,9 @@ def fibonacci_cameras(views: int, distance: float, up=(0.0, 0.0, 1.0)) -> np.nda
     phi = i * math.pi * (3 - math.sqrt(5))
     r = np.sqrt(1 - z * z)
     eye = distance * np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
-    forward = -eye / np.linalg.norm(eye, axis=-1, keepdims=True)
-    right = np.cross(forward, np.asarray(up, dtype=np.float64))
-    right /= np.linalg.norm(right, axis=-1, keepdims=True)
-    down = np.cross(forward, right)
     c2w = np.tile(np.eye(4), (views, 1, 1))
-    c2w[:, :3, 0], c2w[:, :3, 1], c2w[:, :3, 2], c2w[:, :3, 3] = right, down, forward, eye
+    c2w[:, :3, :3] = look_at(eye, np.zeros(3), np.asarray(up, dtype=np.float64))
+    c2w[:, :3, 3] = eye
     return c2w
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from neuralsurf.data.cameras import opengl_to_opencv
 from neuralsurf.data.capture import Capture, Normalization
 from neuralsurf.data.images import read_image
+from neuralsurf.data.normalize import CAMERA_CLEARANCE
 from neuralsurf.errors import NeuralsurfError, where
 
 SPLIT_FILES = {
@@ -253,7 +254,6 @@ def _sphere(data: dict, file: Path) -> Normalization | None:
 
 
 NGP_SCALE, NGP_OFFSET = 0.33, (0.5, 0.5, 0.5)  # instant-NGP's defaults (nerf_loader.h)
-CAMERA_CLEARANCE = 0.9  # the sphere stays inside this fraction of the nearest camera's distance
 NGP_GROWTH = 1.5  # an unbounded instant-NGP scene's sphere grows up to this factor (see below)
 
 

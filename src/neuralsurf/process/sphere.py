@@ -33,12 +33,11 @@ from typing import Literal
 import numpy as np
 
 from neuralsurf.data.capture import Normalization
-from neuralsurf.data.normalize import closest_point_to_axes, points_sphere
+from neuralsurf.data.normalize import CAMERA_CLEARANCE, closest_point_to_axes, points_sphere
 from neuralsurf.errors import NeuralsurfError
 
 SceneType = Literal["object", "indoor", "outdoor"]
 MARGIN = 1.1
-CAMERA_CLEARANCE = 0.9
 SCENERY_SHARE = 0.2
 MIN_POINTS = 10
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+
+from neuralsurf.data.cameras import look_at
 
 
 def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
@@ -18,17 +21,9 @@ def orbit_cameras(c2w: torch.Tensor, n: int) -> torch.Tensor:
     elev = float(elev.clamp(math.radians(10), math.radians(60)))
     a = torch.linalg.svd(torch.eye(3) - up[:, None] * up[None])[0][:, 0]
     b = torch.cross(up, a, dim=0)
-    out = []
-    for k in range(n):
-        phi = 2 * math.pi * k / n
-        pos = dist * (
-            math.cos(elev) * (math.cos(phi) * a + math.sin(phi) * b) + math.sin(elev) * up
-        )
-        z = -pos / pos.norm()
-        x = torch.cross(z, up, dim=0)  # OpenCV: x = y × z with y = -up
-        x = x / x.norm()
-        y = torch.cross(z, x, dim=0)
-        m = torch.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, pos
-        out.append(m)
-    return torch.stack(out)
+    phi = 2 * math.pi * torch.arange(n)[:, None] / n
+    pos = dist * (math.cos(elev) * (phi.cos() * a + phi.sin() * b) + math.sin(elev) * up)
+    out = torch.eye(4).repeat(n, 1, 1)
+    out[:, :3, :3] = torch.from_numpy(look_at(pos.numpy(), np.zeros(3), up.numpy()))
+    out[:, :3, 3] = pos
+    return out

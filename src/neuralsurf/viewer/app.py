@@ -27,6 +27,7 @@ import torch
 import viser
 import viser.transforms as tf
 
+from neuralsurf.data.cameras import look_at
 from neuralsurf.data.scene import Scene
 from neuralsurf.viewer.gate import GateClosed
 from neuralsurf.viewer.geometry import (
@@ -96,10 +97,7 @@ def home_camera(
     elev = np.arcsin(np.clip(d @ up / max(np.linalg.norm(d), 1e-9), -1, 1))
     elev = min(elev + np.radians(20), np.radians(75))
     pos = target + 0.7 * np.linalg.norm(d) * (np.cos(elev) * flat + np.sin(elev) * up)
-    z = (target - pos) / np.linalg.norm(target - pos)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    return CameraState(np.stack([x, np.cross(z, x), z], 1), pos, max(fov_y, np.radians(60)), 1.0)
+    return CameraState(look_at(pos, target, up), pos, max(fov_y, np.radians(60)), 1.0)
 
 
 @dataclass
