@@ -23,7 +23,7 @@ def main() -> None:
     trainer = Trainer(ddp_config(iterations), DataSpec(DDP_SCENE), run)
     trainer.fit(progress=False)
     torch.save(trainer.model.state_dict(), out / f"rank{trainer.group.rank}.pt")
-    distributed.shutdown()
+    distributed.shutdown(together=True)  # a rank tearing gloo down early can abort the other
 
 
 if __name__ == "__main__":

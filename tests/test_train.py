@@ -358,7 +358,9 @@ def test_time_budget_completes_the_whole_schedule(tmp_path):
     """fit --minutes without --iterations lays the schedule over the budget: training ends at
     the budget with the learning rate decayed, every level active and cos-annealing done,
     whatever the machine's speed."""
-    cfg = tiny_config(iterations=3000)
+    # No occupancy grid: its refresh takes longer than the last 5 % of a 3-second schedule, and
+    # a step that jumps over both lr milestones never trains at the final rate.
+    cfg = tiny_config(3000, "sampling.occupancy_res=0")
     cfg.budget_minutes = 0.05
     run = tmp_path / "run"
     summary = Trainer(cfg, DataSpec(SCENE), run).fit(progress=False)
