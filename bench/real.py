@@ -100,6 +100,8 @@ def main() -> None:
     p.add_argument("--points", default="", help="snapshot minutes to measure besides the end")
     p.add_argument("--views", type=int, default=3, help="held-out (and training) views rendered")
     p.add_argument("--set", action="append", default=[], help="config override for fit")
+    p.add_argument("--center", type=float, nargs=3, help="bounding-sphere centre, passed to fit")
+    p.add_argument("--radius", type=float, help="bounding-sphere radius, passed to fit")
     p.add_argument("--output", help="run folder (default: a new folder under bench/runs/)")
     p.add_argument("--no-fit", action="store_true", help="measure the existing --output run")
     p.add_argument("--json")
@@ -118,6 +120,10 @@ def main() -> None:
         cmd += ["--set", "snapshot_minutes=[" + ",".join(f"{m:g}" for m in points) + "]"]
     for s in args.set:
         cmd += ["--set", s]
+    if args.center:
+        cmd += ["--center", *(f"{c:g}" for c in args.center)]
+    if args.radius:
+        cmd += ["--radius", f"{args.radius:g}"]
     fit_wall = None
     if not args.no_fit:
         print(" ".join(cmd), flush=True)
