@@ -178,9 +178,10 @@ class Trainer:
         return self.step
 
     # -- one step --------------------------------------------------------------------------
-    def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sample_batch(self) -> tuple[torch.Tensor, ...]:
         """This process's share of the step's random pixels of random training images:
-        image index (r,), pixels (r, 2) (col, row), rows (r,), and the rays' jitter keys (r,).
+        image index (r,), pixels (r, 2) (col, row), rows (r,), the rays' jitter keys (r,); and
+        the whole step's (image index, column, row) of every process, for the error map.
 
         Every process draws the whole batch from the same generator and keeps its slice, so
         the rays of a step (and their jitter) do not depend on the number of processes.
@@ -194,11 +195,11 @@ class Trainer:
                 n, len(self.scene), self.scene.width, self.scene.height, g
             )
         keys = self.step * n + torch.arange(n, dtype=torch.int64)
-        self._drawn = idx, cols, rows  # the whole batch, for the error map
         share = slice(
             self.group.rank * n // self.group.world, (self.group.rank + 1) * n // self.group.world
         )
-        return idx[share], torch.stack([cols, rows], -1)[share], rows[share], keys[share]
+        pixels = torch.stack([cols, rows], -1)
+        return idx[share], pixels[share], rows[share], keys[share], (idx, cols, rows)
 
     def train_step(self) -> dict[str, float]:
         """One optimisation step; ``metrics["fault"]`` is 1 when it was skipped because the
@@ -217,7 +218,7 @@ class Trainer:
             or self.step % cfg.sampling.occupancy_every == 0
         ):
             occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
-        idx, pixels, rows, keys = self.sample_batch()
+        idx, pixels, rows, keys, drawn = self.sample_batch()
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
         idx_d, cols_d, rows_d = (
@@ -259,7 +260,7 @@ class Trainer:
         else:
             self.optimizer.step()
         if error is not None and not fault:  # the fault check has waited for the copy
-            self.error_map.update(*self._drawn, error)
+            self.error_map.update(*drawn, error)
         # Tensors stay on the device: converting them (a host sync each) waits for the steps
         # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
