@@ -90,6 +90,11 @@ class Run:
 
         return radiance
 
+    def shade(self, mesh: Mesh) -> Mesh:
+        """``mesh`` (normalised frame) with vertex colours from the colour network."""
+        h = self.field_state().eps
+        return vertex_colors(mesh, self.sdf_fn(), self.radiance_fn(), h, device=self.device)
+
     def mesh(
         self,
         resolution: int,
@@ -130,8 +135,7 @@ class Run:
         if keep_largest:
             mesh = keep_largest_component(mesh)
         if colors:
-            h = self.field_state().eps
-            mesh = vertex_colors(mesh, self.sdf_fn(), self.radiance_fn(), h, device=self.device)
+            mesh = self.shade(mesh)
         return transform(mesh, self.to_world)
 
     def render(

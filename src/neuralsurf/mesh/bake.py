@@ -25,7 +25,6 @@ from neuralsurf.mesh.texture import (
     bake_texture,
     check_texture_size,
     render_textured,
-    vertex_colors,
 )
 from neuralsurf.render.files import save_png
 
@@ -97,9 +96,7 @@ def colorize(run: Run, mesh: Mesh, target_faces: int | None = None) -> Mesh:
     local = transform(mesh, np.linalg.inv(run.to_world))
     if target_faces is not None:
         local = decimate(local, target_faces)
-    h = run.field_state().eps
-    local = vertex_colors(local, run.sdf_fn(), run.radiance_fn(), h, device=run.device)
-    return transform(local, run.to_world)
+    return transform(run.shade(local), run.to_world)
 
 
 PREVIEW = "mesh_texture.png"  # in a run folder; the report shows it
