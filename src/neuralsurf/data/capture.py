@@ -17,6 +17,18 @@ import numpy as np
 from neuralsurf.errors import NeuralsurfError
 
 
+def similarity_parts(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """(s, R, t) of a 4x4 ``world = s R p + t`` (s > 0, R a rotation), or None when ``m`` is
+    not one: it mirrors, shears or scales unevenly, or its last row is not 0 0 0 1."""
+    a = m[:3, :3]
+    s = float(np.cbrt(np.linalg.det(a)))
+    if not s > 0 or np.abs(a @ a.T / s**2 - np.eye(3)).max() > 1e-4:
+        return None
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
+        return None
+    return s, a / s, m[:3, 3].copy()
+
+
 @dataclass
 class Normalization:
     """A similarity ``world = to_world @ normalised`` and how it was chosen."""

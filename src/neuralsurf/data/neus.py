@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from neuralsurf.data.capture import Capture, Normalization
+from neuralsurf.data.capture import Capture, Normalization, similarity_parts
 from neuralsurf.data.images import read_image
 from neuralsurf.errors import NeuralsurfError, where
 
@@ -51,13 +51,7 @@ def _similarity(m, label: str) -> np.ndarray:
         raise NeuralsurfError(f"{label} is not numeric") from None
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
         raise NeuralsurfError(f"{label} must be a finite 4x4 matrix (got shape {m.shape})")
-    a = m[:3, :3]
-    s = np.cbrt(np.linalg.det(a))
-    if (
-        not s > 0
-        or np.abs(a @ a.T / s**2 - np.eye(3)).max() > 1e-4
-        or np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9
-    ):
+    if similarity_parts(m) is None:
         raise NeuralsurfError(
             f"{label} is not a similarity (uniform positive scale, rotation, translation)"
         )

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from neuralsurf.data.capture import similarity_parts
 from neuralsurf.render.image import to_uint8
 
 
@@ -28,16 +29,8 @@ class Similarity:
     def of(to_world: np.ndarray) -> Similarity | None:
         """The similarity of a 4x4 ``to_world``, or None when it is not one (it mirrors or
         shears): then the viewer shows the normalised frame instead."""
-        m = np.asarray(to_world, np.float64).reshape(4, 4)
-        a = m[:3, :3]
-        det = np.linalg.det(a)
-        if det <= 0:
-            return None
-        s = float(np.cbrt(det))
-        r = a / s
-        if not np.allclose(r @ r.T, np.eye(3), atol=1e-5):
-            return None
-        return Similarity(s, r, m[:3, 3].copy())
+        parts = similarity_parts(np.asarray(to_world, np.float64).reshape(4, 4))
+        return None if parts is None else Similarity(*parts)
 
     @staticmethod
     def identity() -> Similarity:
