@@ -12,7 +12,14 @@ chromium on the same machine, so its own CPU time (reported) competes with train
 over an SSH tunnel it runs on the user's machine instead.
 
 ``-nice``: the same with every chromium process kept at nice 19 (chromium raises its GPU
-process to -8 itself), which approximates a browser on another machine.
+process to -8 itself).
+
+``remote-idle``, ``remote-moving``: a browser on another machine (the SSH-tunnel case), as the
+training machine sees it: a websocket client in this bench process speaks viser's protocol,
+receives every message the server sends (images, curves, status) and, for ``remote-moving``,
+sends a camera orbiting the object 30 times a second, but draws nothing. What the viewer
+costs the training process (its renders, viser's encoding and sending) is all counted; the
+drawing, which a remote browser does on its own machine, is not.
 
 Then ``neuralsurf view RUN``: seconds from opening the page to the render on screen (the
 centre of the view is no longer the empty background), and the server's own count from
@@ -129,6 +136,85 @@ class Renice(threading.Thread):
             self.stop.wait(0.5)
 
 
+class RemoteClient(threading.Thread):
+    """A viser client without a page: receives everything, sends camera poses.
+
+    ``orbit``: (centre (3,), rotation (3, 3) OpenCV camera-to-world, position (3,), up (3,))
+    of a camera that sees the object; the client sends it once, and with ``moving`` keeps
+    turning it about ``up`` through the centre."""
+
+    def __init__(self, url: str, orbit, moving: bool):
+        super().__init__(daemon=True)
+        import viser
+        from websockets.sync.client import connect
+
+        self.ws = connect(
+            url.replace("http://", "ws://"),
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        )
+        self.orbit, self.moving = orbit, moving
+        self.received = 0
+        self.stop = threading.Event()
+        threading.Thread(target=self._receive, daemon=True).start()
+
+    def _receive(self) -> None:
+        try:
+            for message in self.ws:
+                self.received += len(message)
+        except Exception:  # noqa: BLE001 - the server went away at the end of training
+            pass
+
+    def _send(self, angle: float) -> None:
+        import msgspec
+        import viser.transforms as tf
+
+        centre, rotation, position, up = self.orbit
+        turn = tf.SO3.exp(up * angle).as_matrix()
+        r, p = turn @ rotation, centre + turn @ (position - centre)
+        self.ws.send(
+            msgspec.msgpack.encode(
+                {
+                    "type": "ViewerCameraMessage",
+                    "wxyz": tuple(tf.SO3.from_matrix(r).wxyz.tolist()),
+                    "position": tuple(p.tolist()),
+                    "fov": math.radians(60),
+                    "near": 0.01,
+                    "far": 1000.0,
+                    "image_height": 700,
+                    "image_width": 1024,
+                    "look_at": tuple(centre.tolist()),
+                    "up_direction": tuple(up.tolist()),
+                }
+            )
+        )
+
+    def run(self) -> None:
+        self._send(0.0)
+        k = 0
+        while self.moving and not self.stop.is_set():
+            k += 1
+            self._send(k * 0.02)
+            self.stop.wait(1 / 30)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.ws.close()
+
+
+def orbit_of(data: str, downscale: int):
+    """Training camera 0 in world coordinates, the sphere's centre and the capture's up."""
+    from neuralsurf.data.load import load_scene
+    from neuralsurf.viewer.geometry import Similarity, up_direction
+
+    scene = load_scene(data, split="train", downscale=downscale)
+    sim = Similarity.of(scene.to_world.numpy())
+    poses = [sim.world_pose(m.numpy()) for m in scene.c2w]
+    up = up_direction(np.stack([r for r, _ in poses]))
+    rotation, position = poses[0]
+    return sim.point(np.zeros(3)), rotation, position, up
+
+
 def open_page(pw, url: str, size=(1280, 800)):
     browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
@@ -165,6 +251,23 @@ def fit(args, condition: str, out: Path) -> dict:
         proc = Proc(cmd)
         assert proc.finish() == 0, "\n".join(proc.lines)
         result["wall_s"] = time.perf_counter() - t0
+    elif condition.startswith("remote"):
+        proc = Proc([*cmd, "--viewer", "--port", "0"])
+        url = proc.wait_for(r"viewer: (http://\S+)").group(1)
+        orbit = orbit_of(args.data, args.downscale)
+        client = RemoteClient(url, orbit, moving=condition.endswith("moving"))
+        client.start()
+        first = proc.wait_for(r"first image sent to a browser ([\d.]+) s")
+        result["first_image_s_while_training"] = float(first.group(1))
+        t0 = time.perf_counter()
+        time.sleep(2.0)
+        result["from_step"] = max(args.measure_from, last_step(out) + 10)
+        rc = proc.finish()
+        result["wall_s"] = time.perf_counter() - t0
+        result["received_mb"] = client.received / 1e6
+        client.close()
+        assert rc == 0, "\n".join(proc.lines)
+        result.update(viewer_counts(proc))
     else:
         from playwright.sync_api import sync_playwright
 
@@ -203,15 +306,20 @@ def fit(args, condition: str, out: Path) -> dict:
             if renice is not None:
                 renice.stop.set()
         assert rc == 0, "\n".join(proc.lines)
-        m = re.search(
-            r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) slices",
-            "\n".join(proc.lines),
-        )
-        result.update(images=int(m[1]), strips=int(m[2]), viewer_s=float(m[3]))
+        result.update(viewer_counts(proc))
     result.setdefault("from_step", args.measure_from)
     result["it_per_s"] = it_per_s(out, result["from_step"])
     print(json.dumps(result), flush=True)
     return result
+
+
+def viewer_counts(proc: Proc) -> dict:
+    """The images, strips and seconds the viewer reports at the end of a training."""
+    m = re.search(
+        r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) slices",
+        "\n".join(proc.lines),
+    )
+    return {"images": int(m[1]), "strips": int(m[2]), "viewer_s": float(m[3])}
 
 
 def last_step(run: Path) -> int:
@@ -272,9 +380,10 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[])
     p.add_argument(
         "--conditions",
-        default="none,idle,moving,idle-nice,moving-nice",
-        help="comma-separated: none, idle, moving, and idle-nice, moving-nice (the browser at "
-        "nice 19)",
+        default="none,idle,moving,remote-idle,remote-moving",
+        help="comma-separated: none, idle, moving (a browser on this machine), idle-nice, "
+        "moving-nice (that browser at nice 19), remote-idle, remote-moving (a client that "
+        "receives everything and draws nothing: a browser on another machine)",
     )
     p.add_argument("--view", help="a finished run for the time to first image")
     p.add_argument("--screenshot", help="write a screenshot of the view there")
