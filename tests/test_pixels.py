@@ -63,3 +63,17 @@ def test_rays_whose_error_is_not_finite_leave_the_map_as_it_was():
     )
     assert float(m.errors[0]) == 0.5 and abs(float(m.errors[1]) - 0.1) < 1e-6
     m.draw(16, torch.Generator().manual_seed(0))  # still a distribution
+
+
+def test_the_schedules_error_weight_scales_the_error_driven_share():
+    m = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5)
+    g = torch.Generator().manual_seed(0)
+    m.update(torch.tensor([0]), torch.tensor([0]), torch.tensor([0]), torch.tensor([1.0]))
+    m.errors.zero_()
+    m.errors[3] = 1.0  # all the error in the bottom-right tile
+    for weight, driven in ((1.0, 0.5), (0.5, 0.25), (0.0, 0.0)):
+        idx, cols, rows = m.draw(20000, g, weight)
+        in_tile = ((cols >= 8) & (rows >= 8)).float().mean()
+        # uniform draws put a quarter of themselves there too
+        expected = driven + (1 - driven) * 0.25
+        assert abs(float(in_tile) - expected) < 0.01, (weight, float(in_tile))

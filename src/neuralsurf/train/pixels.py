@@ -36,9 +36,12 @@ class ErrorMap:
         self.errors = torch.zeros(n_images * self.tiles_y * self.tiles_x)
         self.started = False
 
-    def draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
-        """``n`` pixels: image index, column and row, each (n,) long."""
-        n_err = 0 if not self.started else int(round(n * (1.0 - self.uniform_share)))
+    def draw(
+        self, n: int, generator: torch.Generator, weight: float = 1.0
+    ) -> tuple[torch.Tensor, ...]:
+        """``n`` pixels: image index, column and row, each (n,) long; ``weight`` scales the
+        error-driven share (the schedule's ``error_fade``)."""
+        n_err = 0 if not self.started else int(round(n * (1.0 - self.uniform_share) * weight))
         n_uni = n - n_err
         idx, cols, rows = uniform_pixels(n_uni, self.n, self.width, self.height, generator)
         if n_err == 0:

@@ -178,10 +178,11 @@ class Trainer:
         return self.step
 
     # -- one step --------------------------------------------------------------------------
-    def sample_batch(self) -> tuple[torch.Tensor, ...]:
+    def sample_batch(self, error_weight: float = 1.0) -> tuple[torch.Tensor, ...]:
         """This process's share of the step's random pixels of random training images:
         image index (r,), pixels (r, 2) (col, row), rows (r,), the rays' jitter keys (r,); and
-        the whole step's (image index, column, row) of every process, for the error map.
+        the whole step's (image index, column, row) of every process, for the error map
+        (``error_weight``: the schedule's scale of its share).
 
         Every process draws the whole batch from the same generator and keeps its slice, so
         the rays of a step (and their jitter) do not depend on the number of processes.
@@ -189,7 +190,7 @@ class Trainer:
         n = self.cfg.rays_per_step
         g = self.generator
         if self.error_map is not None:
-            idx, cols, rows = self.error_map.draw(n, g)
+            idx, cols, rows = self.error_map.draw(n, g, error_weight)
         else:
             idx, cols, rows = uniform_pixels(
                 n, len(self.scene), self.scene.width, self.scene.height, g
@@ -218,7 +219,7 @@ class Trainer:
             or self.step % cfg.sampling.occupancy_every == 0
         ):
             occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
-        idx, pixels, rows, keys, drawn = self.sample_batch()
+        idx, pixels, rows, keys, drawn = self.sample_batch(values.error_weight)
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
         idx_d, cols_d, rows_d = (
@@ -273,6 +274,7 @@ class Trainer:
             "eps": values.eps,
             "curvature_weight": values.curvature_weight,
             "cos_anneal": values.cos_anneal,
+            "error_weight": values.error_weight,
             "occupancy": 1.0 if occupancy is None else occupancy.occupied.float().mean(),
             "sampled_rays": float(out.ray_index.numel()),
             "fault": float(fault),
