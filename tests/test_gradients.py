@@ -23,10 +23,10 @@ R = 0.5
 
 
 def as_field(f):
-    """Wrap ``f(x) -> (P,)`` as a field returning (sdf, feature); the feature is x itself."""
+    """Wrap ``f(x) -> (P,)`` as a field returning (sdf, feature); the feature is 2 x."""
 
-    def field(x: torch.Tensor):
-        return f(x), 2.0 * x
+    def field(x: torch.Tensor, features: int | None = None):
+        return f(x), 2.0 * x[:features]
 
     return field
 
@@ -254,3 +254,32 @@ def test_geometric_init_ignores_the_encoding():
     mask = torch.zeros(SMALL_GRID.levels)
     with torch.no_grad():
         torch.testing.assert_close(net.sdf(x), net.sdf(x, mask), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("encoding", ["hashgrid", "fourier"])
+def test_feature_of_the_first_points_only_matches_the_full_forward_and_backward(encoding):
+    """``forward(x, features=n)``: the SDF of every point and the feature of the first n, as
+    the full forward gives them, with the same parameter gradients (the taps' shortcut)."""
+    cfg = INIT_CASES[encoding][0]
+    torch.manual_seed(0)
+    net = SDFNetwork(cfg).double()  # float64: the same arithmetic, so tight tolerances
+    with torch.no_grad():  # leave the initialisation, so every column of the last layer counts
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    x, n = ball(50).double(), 10
+
+    def loss_and_grads(sdf, feat):
+        loss = (sdf**2).sum() + (feat.sin() * torch.arange(feat.shape[1])).sum()
+        grads = torch.autograd.grad(loss, list(net.parameters()), allow_unused=True)
+        return loss, grads
+
+    sdf_full, feat_full = net(x)
+    sdf_part, feat_part = net(x, features=n)
+    assert feat_part.shape == (n, cfg.feature_dim)
+    torch.testing.assert_close(sdf_part, sdf_full, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(feat_part, feat_full[:n], rtol=1e-12, atol=1e-12)
+    loss_full, grads_full = loss_and_grads(sdf_full, feat_full[:n])
+    loss_part, grads_part = loss_and_grads(sdf_part, feat_part)
+    torch.testing.assert_close(loss_part, loss_full, rtol=1e-12, atol=1e-12)
+    for a, b in zip(grads_part, grads_full, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)

@@ -41,32 +41,34 @@ class SDFDerivatives:
 
 
 def sdf_derivatives(
-    field: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+    field: Callable[..., tuple[torch.Tensor, torch.Tensor]],
     x: torch.Tensor,
     mode: GradientMode,
     eps: float,
     laplacian: bool = True,
 ) -> SDFDerivatives:
-    """Evaluate ``field(x) -> (sdf (P,), feature (P, D))`` with derivatives. x: (P, 3)."""
+    """Evaluate ``field(x, features=None) -> (sdf (P,), feature (F, D))`` with derivatives, x:
+    (P, 3); the numerical schemes ask for the feature of the first ``features`` points only
+    (the centres: the taps after them need the SDF alone)."""
     n = x.shape[0]
     match mode:
         case "central6":
             offsets = torch.cat([torch.eye(3), -torch.eye(3)]).to(x) * eps  # (6, 3)
             pts = torch.cat([x, (x[None] + offsets[:, None]).reshape(-1, 3)])
-            sdf_all, feat_all = field(pts)
+            sdf_all, feat = field(pts, features=n)
             f0, taps = sdf_all[:n], sdf_all[n:].reshape(6, n)
             grad = (taps[:3] - taps[3:]).T / (2 * eps)
             lap = ((taps[:3] + taps[3:]).sum(0) - 6 * f0) / eps**2 if laplacian else None
-            return SDFDerivatives(f0, feat_all[:n], grad, lap)
+            return SDFDerivatives(f0, feat, grad, lap)
         case "tetra4":
             h = eps / math.sqrt(3.0)
             v = TETRA.to(x)
             pts = torch.cat([x, (x[None] + h * v[:, None]).reshape(-1, 3)])
-            sdf_all, feat_all = field(pts)
+            sdf_all, feat = field(pts, features=n)
             f0, taps = sdf_all[:n], sdf_all[n:].reshape(4, n)
             grad = (taps.T @ v) / (4 * h)
             lap = (taps.sum(0) - 4 * f0) / (2 * h * h) if laplacian else None
-            return SDFDerivatives(f0, feat_all[:n], grad, lap)
+            return SDFDerivatives(f0, feat, grad, lap)
         case "analytical":
             with torch.enable_grad():
                 xg = x if x.requires_grad else x.detach().requires_grad_(True)

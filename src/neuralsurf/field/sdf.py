@@ -91,16 +91,24 @@ class SDFNetwork(nn.Module):
         return fourier_encode(x, self.cfg.fourier_freqs)
 
     def forward(
-        self, x: torch.Tensor, level_mask: torch.Tensor | None = None
+        self, x: torch.Tensor, level_mask: torch.Tensor | None = None, features: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """SDF (P,) at every point, and the feature of the first ``features`` points only
+        (None: all): the finite-difference taps need no feature, and its columns are most of
+        the last layer's work."""
         inp = torch.cat([x, self.encode(x, level_mask)], -1)
         h = inp
         for i, lin in enumerate(self.linears[:-1]):
             if i in self.cfg.skips:
                 h = torch.cat([h, inp], -1) / math.sqrt(2.0)
             h = self.act(lin(h))
-        out = self.linears[-1](h)
-        return out[:, 0], out[:, 1:]
+        last = self.linears[-1]
+        if features is None:
+            out = last(h)
+            return out[:, 0], out[:, 1:]
+        head = last(h[:features])
+        tail = nn.functional.linear(h[features:], last.weight[:1], last.bias[:1])
+        return torch.cat([head[:, 0], tail[:, 0]]), head[:, 1:]
 
     def sdf(self, x: torch.Tensor, level_mask: torch.Tensor | None = None) -> torch.Tensor:
         return self.forward(x, level_mask)[0]

@@ -243,8 +243,8 @@ def render_rays(
         pts, dirs = pts[evaluated], dirs[evaluated]
         img = None if img is None else img[evaluated]
 
-    def field(x: torch.Tensor):
-        return model.sdf(x, state.level_mask)
+    def field(x: torch.Tensor, features: int | None = None):
+        return model.sdf(x, state.level_mask, features)
 
     der = sdf_derivatives(field, pts, state.gradient_mode, state.eps, laplacian=laplacian)
     normals = torch.nn.functional.normalize(der.gradient, dim=-1)
