@@ -190,12 +190,17 @@ class RemoteClient(threading.Thread):
         )
 
     def run(self) -> None:
-        self._send(0.0)
-        k = 0
-        while self.moving and not self.stop.is_set():
-            k += 1
-            self._send(k * 0.02)
-            self.stop.wait(1 / 30)
+        from websockets.exceptions import ConnectionClosed
+
+        self.sent = 0
+        try:
+            self._send(0.0)
+            while self.moving and not self.stop.is_set():
+                self.sent += 1
+                self._send(self.sent * 0.02)
+                self.stop.wait(1 / 30)
+        except ConnectionClosed:  # training ended, the server with it
+            pass
 
     def close(self) -> None:
         self.stop.set()
@@ -265,6 +270,7 @@ def fit(args, condition: str, out: Path) -> dict:
         rc = proc.finish()
         result["wall_s"] = time.perf_counter() - t0
         result["received_mb"] = client.received / 1e6
+        result["camera_moves"] = client.sent
         client.close()
         assert rc == 0, "\n".join(proc.lines)
         result.update(viewer_counts(proc))
