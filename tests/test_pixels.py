@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from neuralsurf.train.pixels import ErrorMap
+from neuralsurf.train.pixels import ErrorMap, PixelSampler
 
 
 def test_draws_stay_inside_images_whose_size_is_not_a_multiple_of_the_tile():
@@ -77,3 +77,22 @@ def test_the_schedules_error_weight_scales_the_error_driven_share():
         # uniform draws put a quarter of themselves there too
         expected = driven + (1 - driven) * 0.25
         assert abs(float(in_tile) - expected) < 0.01, (weight, float(in_tile))
+
+
+def test_the_slices_of_three_processes_make_the_draw_of_one():
+    error_map = ErrorMap(3, width=16, height=8, tile=4, uniform_share=0.5)
+    error_map.update(torch.tensor([1]), torch.tensor([2]), torch.tensor([3]), torch.tensor([0.5]))
+    for em in (None, error_map):
+
+        def draw(rank: int, world: int, em=em):
+            sampler = PixelSampler(10, 3, 16, 8, em, rank, world)
+            return sampler.draw(7, torch.Generator().manual_seed(3))
+
+        idx, pixels, keys, drawn = draw(0, 1)
+        assert keys.tolist() == list(range(70, 80))  # the jitter keys of step 7
+        assert torch.equal(pixels, torch.stack(drawn[1:], -1)) and torch.equal(idx, drawn[0])
+        parts = [draw(r, 3) for r in range(3)]
+        assert [len(p[0]) for p in parts] == [3, 3, 4]
+        for i, whole in enumerate((idx, pixels, keys)):
+            assert torch.equal(torch.cat([p[i] for p in parts]), whole)
+        assert all(torch.equal(a, b) for p in parts for a, b in zip(p[3], drawn, strict=True))

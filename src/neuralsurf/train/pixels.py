@@ -26,6 +26,46 @@ def uniform_pixels(
     return idx, cols, rows
 
 
+class PixelSampler:
+    """Each step's pixels, uniformly or from an :class:`ErrorMap`.
+
+    Every process draws the whole step from the same generator and keeps its slice, so the
+    rays of a step (and their jitter) do not depend on the number of processes.
+    """
+
+    def __init__(
+        self,
+        n_rays: int,
+        n_images: int,
+        width: int,
+        height: int,
+        error_map: ErrorMap | None = None,
+        rank: int = 0,
+        world: int = 1,
+    ):
+        self.n, self.size, self.error_map = n_rays, (n_images, width, height), error_map
+        self.share = slice(rank * n_rays // world, (rank + 1) * n_rays // world)
+
+    def draw(
+        self, step: int, generator: torch.Generator, error_weight: float = 1.0
+    ) -> tuple[torch.Tensor, ...]:
+        """This process's rays of step ``step``: image index (r,), pixels (r, 2) (col, row),
+        jitter keys (r,); and the whole step's (image index, column, row) for :meth:`update`
+        (``error_weight``: the schedule's scale of the error map's share)."""
+        if self.error_map is not None:
+            idx, cols, rows = self.error_map.draw(self.n, generator, error_weight)
+        else:
+            idx, cols, rows = uniform_pixels(self.n, *self.size, generator)
+        keys = step * self.n + torch.arange(self.n, dtype=torch.int64)
+        s = self.share
+        return idx[s], torch.stack([cols, rows], -1)[s], keys[s], (idx, cols, rows)
+
+    def update(self, drawn: tuple[torch.Tensor, ...], error: torch.Tensor) -> None:
+        """The colour error (R,) of the rays of every process of the step ``drawn``."""
+        if self.error_map is not None:
+            self.error_map.update(*drawn, error)
+
+
 class ErrorMap:
     def __init__(self, n_images: int, width: int, height: int, tile: int, uniform_share: float):
         self.n, self.width, self.height, self.tile = n_images, width, height, tile

@@ -46,7 +46,7 @@ from neuralsurf.settings.schedules import growth_of, step_values
 from neuralsurf.train import losses
 from neuralsurf.train.faults import FaultPolicy, non_finite
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
-from neuralsurf.train.pixels import ErrorMap, uniform_pixels
+from neuralsurf.train.pixels import ErrorMap, PixelSampler
 from neuralsurf.train.preflight import check_fits, check_memory, check_processes
 from neuralsurf.train.run_folder import RunFolder, StepLog
 from neuralsurf.train.stopping import Stopping
@@ -108,12 +108,14 @@ class Trainer:
             self.occupancy = OccupancyGrid(
                 cfg.sampling.occupancy_res, cfg.sampling.occupancy_margin, self.device
             )
-        self.error_map = None
+        s = self.scene
+        error_map = None
         if cfg.pixel_sampling == "error":
-            s = self.scene
-            self.error_map = ErrorMap(
-                len(s), s.width, s.height, cfg.error_tile, cfg.error_uniform_share
-            )
+            error_map = ErrorMap(len(s), s.width, s.height, cfg.error_tile, cfg.error_uniform_share)
+        g = self.group
+        self.pixels = PixelSampler(
+            cfg.rays_per_step, len(s), s.width, s.height, error_map, g.rank, g.world
+        )
         self.step = 0
         self.elapsed = 0.0
         self.faults = FaultPolicy(cfg.fault_patience, cfg.fault_lr_factor, cfg.fault_max_rollbacks)
@@ -124,8 +126,8 @@ class Trainer:
             self.elapsed = _resume.elapsed
             self.faults.restore(_resume.faults)
             restore_rng(_resume.rng, self.generator)
-            if self.error_map is not None and _resume.error_map is not None:
-                self.error_map.restore(_resume.error_map)
+            if error_map is not None and _resume.error_map is not None:
+                error_map.restore(_resume.error_map)
         self.renderer = self.group.parallel(RayRenderer(self.model), self.device)
 
     @property
@@ -153,7 +155,7 @@ class Trainer:
             world=self.group.world,
             occupancy=None if self.occupancy is None else self.occupancy.occupied.cpu(),
             rng=rng_state(self.generator),
-            error_map=None if self.error_map is None else self.error_map.state(),
+            error_map=None if self.pixels.error_map is None else self.pixels.error_map.state(),
         )
 
     def _load_weights(self, ck: Checkpoint) -> None:
@@ -178,30 +180,6 @@ class Trainer:
         return self.step
 
     # -- one step --------------------------------------------------------------------------
-    def sample_batch(self, error_weight: float = 1.0) -> tuple[torch.Tensor, ...]:
-        """This process's share of the step's random pixels of random training images:
-        image index (r,), pixels (r, 2) (col, row), rows (r,), the rays' jitter keys (r,); and
-        the whole step's (image index, column, row) of every process, for the error map
-        (``error_weight``: the schedule's scale of its share).
-
-        Every process draws the whole batch from the same generator and keeps its slice, so
-        the rays of a step (and their jitter) do not depend on the number of processes.
-        """
-        n = self.cfg.rays_per_step
-        g = self.generator
-        if self.error_map is not None:
-            idx, cols, rows = self.error_map.draw(n, g, error_weight)
-        else:
-            idx, cols, rows = uniform_pixels(
-                n, len(self.scene), self.scene.width, self.scene.height, g
-            )
-        keys = self.step * n + torch.arange(n, dtype=torch.int64)
-        share = slice(
-            self.group.rank * n // self.group.world, (self.group.rank + 1) * n // self.group.world
-        )
-        pixels = torch.stack([cols, rows], -1)
-        return idx[share], pixels[share], rows[share], keys[share], (idx, cols, rows)
-
     def train_step(self) -> dict[str, float]:
         """One optimisation step; ``metrics["fault"]`` is 1 when it was skipped because the
         loss or a gradient was not finite (the parameters are then untouched)."""
@@ -219,14 +197,10 @@ class Trainer:
             or self.step % cfg.sampling.occupancy_every == 0
         ):
             occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
-        idx, pixels, rows, keys, drawn = self.sample_batch(values.error_weight)
+        idx, pixels, keys, drawn = self.pixels.draw(self.step, self.generator, values.error_weight)
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
-        idx_d, cols_d, rows_d = (
-            idx.to(self.device),
-            pixels[:, 0].to(self.device),
-            rows.to(self.device),
-        )
+        idx_d, cols_d, rows_d = idx.to(self.device), *pixels.to(self.device).unbind(-1)
         target = self.images[idx_d, rows_d, cols_d]
         out = self.renderer(
             rays_o,
@@ -250,7 +224,7 @@ class Trainer:
             out, target, mask, cfg.schedule, values.curvature_weight, counted, per_process
         )
         error = None
-        if self.error_map is not None:  # of all processes' rays, copied during the backward
+        if self.pixels.error_map is not None:  # all processes' rays, copied during the backward
             error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
             error = error.to("cpu", non_blocking=True)
         self.optimizer.zero_grad(set_to_none=True)
@@ -261,7 +235,7 @@ class Trainer:
         else:
             self.optimizer.step()
         if error is not None and not fault:  # the fault check has waited for the copy
-            self.error_map.update(*drawn, error)
+            self.pixels.update(drawn, error)
         # Tensors stay on the device: converting them (a host sync each) waits for the steps
         # that are logged (:func:`neuralsurf.train.run_folder.log_row`).
         return {
