@@ -464,6 +464,14 @@ CASES: dict[str, Case] = {
         lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "model.sdf.grid.levels=0"),
         ("model.sdf.grid.levels", "got 0"),
     ),
+    "fit: an error fade of one fraction": Case(
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.error_fade=[0.5]"),
+        ("schedule.error_fade", "two fractions", "[0.5]"),
+    ),
+    "fit: an error fade that ends before it starts": Case(
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.error_fade=[0.8,0.3]"),
+        ("schedule.error_fade", "start <= end", "[0.8, 0.3]"),
+    ),
     "fit: NaN learning rate": Case(
         lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.lr=NaN"),
         ("schedule.lr", "finite", "nan"),

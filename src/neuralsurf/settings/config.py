@@ -193,6 +193,12 @@ def check(cfg: TrainConfig) -> TrainConfig:
             f"setting 'mesh_resolution' must be 0 (no mesh) or at least 8, got "
             f"{cfg.mesh_resolution}"
         )
+    fade = sched.error_fade
+    if len(fade) != 2 or fade[0] > fade[1]:
+        raise NeuralsurfError(
+            "setting 'schedule.error_fade' must be two fractions (start, end) with start <= "
+            f"end, got {list(fade)}"
+        )
     bad_skip = [k for k in cfg.model.sdf.skips if not 0 < k < cfg.model.sdf.layers]
     if bad_skip:
         raise NeuralsurfError(
