@@ -17,6 +17,7 @@ from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
 
 METRICS_GLOB = "metrics_*.json"
 LOG = "log.jsonl"  # one JSON object per logged step or event, written by training
+FINAL = ("loss", "rgb_l1", "eikonal", "curvature", "psnr", "inv_s", "it_per_s", "rays_per_s")
 
 
 def log_rows(path: Path) -> list[dict]:
@@ -33,6 +34,15 @@ def log_rows(path: Path) -> list[dict]:
         if isinstance(row, dict):
             rows.append(row)
     return rows
+
+
+def _json_file(path: Path) -> dict:
+    """A JSON object written into the run, or {} where it is missing or unreadable."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return value if isinstance(value, dict) else {}
 
 
 def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
@@ -97,22 +107,11 @@ def write_report(run_dir: Path) -> Path:
     rows = log_rows(run_dir / LOG)
     # Training and validation rows; fault, roll-back and warning rows are events, not points.
     train, val = [r for r in rows if "loss" in r], [r for r in rows if "val_psnr" in r]
-    cfg = (
-        json.loads((run_dir / "config.json").read_text())
-        if (run_dir / "config.json").is_file()
-        else {}
-    )
-    data = (
-        json.loads((run_dir / "data.json").read_text()) if (run_dir / "data.json").is_file() else {}
-    )
+    cfg, data = _json_file(run_dir / "config.json"), _json_file(run_dir / "data.json")
     has_plot = plot_curves(train, val, run_dir / "report_curves.png")
     mesh = mesh_stats(run_dir / "mesh.ply")
-    metrics = {}
-    for p in sorted(run_dir.glob(METRICS_GLOB)):
-        try:
-            metrics[p.stem.removeprefix("metrics_")] = json.loads(p.read_text())
-        except json.JSONDecodeError:
-            continue
+    metrics = {p.stem.removeprefix("metrics_"): _json_file(p) for p in run_dir.glob(METRICS_GLOB)}
+    metrics = {name: m for name, m in sorted(metrics.items()) if m}
     val_images = sorted((run_dir / "val").glob("*.png")) if (run_dir / "val").is_dir() else []
     renders = (
         sorted((run_dir / "render").glob("*_rgb.png"))[:3] if (run_dir / "render").is_dir() else []
@@ -123,19 +122,7 @@ def write_report(run_dir: Path) -> Path:
         "preset": cfg.get("preset"),
         "steps": last.get("step"),
         "elapsed_s": last.get("elapsed_s"),
-        "final": {
-            k: last.get(k)
-            for k in (
-                "loss",
-                "rgb_l1",
-                "eikonal",
-                "curvature",
-                "psnr",
-                "inv_s",
-                "it_per_s",
-                "rays_per_s",
-            )
-        },
+        "final": {k: last.get(k) for k in FINAL},
         "val_psnr": [(r["step"], r["val_psnr"]) for r in val],
         "mesh": mesh,
         "metrics": metrics,
