@@ -465,12 +465,12 @@ CASES: dict[str, Case] = {
         ("model.sdf.grid.levels", "got 0"),
     ),
     "fit: an error fade of one fraction": Case(
-        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.error_fade=[0.5]"),
-        ("schedule.error_fade", "two fractions", "[0.5]"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "error_fade=[0.5]"),
+        ("error_fade", "two epochs", "[0.5]"),
     ),
     "fit: an error fade that ends before it starts": Case(
-        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.error_fade=[0.8,0.3]"),
-        ("schedule.error_fade", "start <= end", "[0.8, 0.3]"),
+        lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "error_fade=[0.8,0.3]"),
+        ("error_fade", "start <= end", "[0.8, 0.3]"),
     ),
     "fit: NaN learning rate": Case(
         lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "schedule.lr=NaN"),

@@ -65,18 +65,28 @@ def test_rays_whose_error_is_not_finite_leave_the_map_as_it_was():
     m.draw(16, torch.Generator().manual_seed(0))  # still a distribution
 
 
-def test_the_schedules_error_weight_scales_the_error_driven_share():
-    m = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5)
+def test_the_error_driven_share_fades_over_the_epochs_drawn():
+    # 1 image of 16 x 16 = 256 pixels; fading from 1 to 3 epochs (256 to 768 rays drawn)
+    m = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5, fade=(1.0, 3.0))
     g = torch.Generator().manual_seed(0)
     m.update(torch.tensor([0]), torch.tensor([0]), torch.tensor([0]), torch.tensor([1.0]))
     m.errors.zero_()
     m.errors[3] = 1.0  # all the error in the bottom-right tile
-    for weight, driven in ((1.0, 0.5), (0.5, 0.25), (0.0, 0.0)):
-        idx, cols, rows = m.draw(20000, g, weight)
-        in_tile = ((cols >= 8) & (rows >= 8)).float().mean()
-        # uniform draws put a quarter of themselves there too
-        expected = driven + (1 - driven) * 0.25
-        assert abs(float(in_tile) - expected) < 0.01, (weight, float(in_tile))
+    for drawn, weight in ((0, 1.0), (255, 1.0), (512, 0.5), (768, 0.0), (10_000, 0.0)):
+        m.drawn = drawn
+        assert m.weight() == weight
+        idx, cols, rows = m.draw(20000, g)
+        assert m.drawn == drawn + 20000
+        driven = 0.5 * weight
+        in_tile = float(((cols >= 8) & (rows >= 8)).float().mean())
+        assert abs(in_tile - (driven + (1 - driven) * 0.25)) < 0.01, (drawn, in_tile)
+    m.drawn = 300
+    other = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5, fade=(1.0, 3.0))
+    other.restore(m.state())
+    assert other.drawn == 300  # a resumed run fades where it left off
+    never = ErrorMap(1, width=16, height=16, tile=8, uniform_share=0.5)
+    never.drawn = 10**9
+    assert never.weight() == 1.0
 
 
 def test_the_slices_of_three_processes_make_the_draw_of_one():

@@ -13,7 +13,6 @@ from neuralsurf.settings.schedules import (
     active_levels,
     cos_anneal,
     curvature_weight,
-    error_weight,
     finite_difference_eps,
     growth_of,
     lr_factor,
@@ -143,17 +142,6 @@ def test_step_values_combines_the_schedules(step):
     assert v.eps == finite_difference_eps(CFG, active, RES)
     assert v.curvature_weight == curvature_weight(CFG, step, active, g)
     assert v.cos_anneal == cos_anneal(CFG, step)
-    assert v.error_weight == error_weight(CFG, step) == 1.0  # no fade by default
-
-
-@pytest.mark.parametrize(
-    "step, expected", [(0, 1.0), (299, 1.0), (300, 1.0), (400, 0.75), (600, 0.25), (700, 0.0)]
-)
-def test_error_weight_fades_linearly_between_its_two_fractions(step, expected):
-    cfg = dataclasses.replace(CFG, error_fade=(0.3, 0.7))
-    assert error_weight(cfg, step) == pytest.approx(expected, abs=1e-12)
-    assert error_weight(dataclasses.replace(CFG, error_fade=(0.5, 0.5)), 499) == 1.0
-    assert error_weight(dataclasses.replace(CFG, error_fade=(0.5, 0.5)), 500) == 0.0
 
 
 def test_step_values_without_a_hash_grid():

@@ -45,6 +45,12 @@ class TrainConfig:
     """Tile size in pixels of the error map of ``pixel_sampling=error``."""
     error_uniform_share: float = setting(0.5, 0, 1)
     """Share of the rays of ``pixel_sampling=error`` drawn uniformly."""
+    error_fade: tuple[float, ...] = setting((0.75, 2.0), 0, 1000.0)
+    """Epochs (rays drawn / training pixels) between which the error-driven share of
+    ``pixel_sampling=error`` falls linearly to none. Until every pixel has been drawn about
+    once the map speeds learning up; later its weight on the hard pixels fits the training
+    views at the held-out ones' cost. A run that ends before the first value never fades
+    (15 minutes of DTU at 400 px: 0.6 epochs)."""
     downscale: int = setting(1, 1, 1024)
     """Integer image downscale factor."""
     seed: int = setting(0, 0, 9223372036854775807)
@@ -193,11 +199,10 @@ def check(cfg: TrainConfig) -> TrainConfig:
             f"setting 'mesh_resolution' must be 0 (no mesh) or at least 8, got "
             f"{cfg.mesh_resolution}"
         )
-    fade = sched.error_fade
-    if len(fade) != 2 or fade[0] > fade[1]:
+    if len(cfg.error_fade) != 2 or cfg.error_fade[0] > cfg.error_fade[1]:
         raise NeuralsurfError(
-            "setting 'schedule.error_fade' must be two fractions (start, end) with start <= "
-            f"end, got {list(fade)}"
+            "setting 'error_fade' must be two epochs (start, end) with start <= end, got "
+            f"{list(cfg.error_fade)}"
         )
     bad_skip = [k for k in cfg.model.sdf.skips if not 0 < k < cfg.model.sdf.layers]
     if bad_skip:

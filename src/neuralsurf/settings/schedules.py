@@ -52,10 +52,6 @@ class ScheduleConfig:
     """Fraction of training over which the NeuS cos-annealing ratio goes from 0 to 1."""
     mask_weight: float = setting(0.0, 0, 10000.0)
     """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off."""
-    error_fade: tuple[float, ...] = setting((1.0, 1.0), 0, 1)
-    """Fractions of training (start, end) over which the error-driven share of the rays of
-    ``pixel_sampling=error`` falls linearly to none (then every pixel is drawn uniformly);
-    (1, 1): it never does."""
 
 
 @dataclass
@@ -67,7 +63,6 @@ class StepValues:
     eps: float
     curvature_weight: float
     cos_anneal: float
-    error_weight: float = 1.0  # the error-driven share of the rays, times this
 
 
 def lr_factor(cfg: ScheduleConfig, step: int) -> float:
@@ -104,14 +99,6 @@ def cos_anneal(cfg: ScheduleConfig, step: int) -> float:
     return 1.0 if end <= 0 else min(1.0, step / end)
 
 
-def error_weight(cfg: ScheduleConfig, step: int) -> float:
-    """1 before ``error_fade[0]``, falling linearly to 0 at ``error_fade[1]``."""
-    start, end = (f * cfg.iterations for f in cfg.error_fade)
-    if step < start:
-        return 1.0
-    return 0.0 if step >= end else (end - step) / (end - start)
-
-
 def step_values(
     cfg: ScheduleConfig, step: int, resolutions: list[int], growth: float
 ) -> StepValues:
@@ -124,7 +111,6 @@ def step_values(
         eps=finite_difference_eps(cfg, active, resolutions),
         curvature_weight=curvature_weight(cfg, step, active, growth),
         cos_anneal=cos_anneal(cfg, step),
-        error_weight=error_weight(cfg, step),
     )
 
 

@@ -46,19 +46,20 @@ class PixelSampler:
         self.n, self.size, self.error_map = n_rays, (n_images, width, height), error_map
         self.share = slice(rank * n_rays // world, (rank + 1) * n_rays // world)
 
-    def draw(
-        self, step: int, generator: torch.Generator, error_weight: float = 1.0
-    ) -> tuple[torch.Tensor, ...]:
+    def draw(self, step: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
         """This process's rays of step ``step``: image index (r,), pixels (r, 2) (col, row),
-        jitter keys (r,); and the whole step's (image index, column, row) for :meth:`update`
-        (``error_weight``: the schedule's scale of the error map's share)."""
+        jitter keys (r,); and the whole step's (image index, column, row) for :meth:`update`."""
         if self.error_map is not None:
-            idx, cols, rows = self.error_map.draw(self.n, generator, error_weight)
+            idx, cols, rows = self.error_map.draw(self.n, generator)
         else:
             idx, cols, rows = uniform_pixels(self.n, *self.size, generator)
         keys = step * self.n + torch.arange(self.n, dtype=torch.int64)
         s = self.share
         return idx[s], torch.stack([cols, rows], -1)[s], keys[s], (idx, cols, rows)
+
+    def error_weight(self) -> float:
+        """The error map's fade factor now (0 without one), for the log."""
+        return 0.0 if self.error_map is None else self.error_map.weight()
 
     def update(self, drawn: tuple[torch.Tensor, ...], error: torch.Tensor) -> None:
         """The colour error (R,) of the rays of every process of the step ``drawn``."""
@@ -67,21 +68,40 @@ class PixelSampler:
 
 
 class ErrorMap:
-    def __init__(self, n_images: int, width: int, height: int, tile: int, uniform_share: float):
+    """``fade``: epochs (rays drawn / pixels) between which the error-driven share falls
+    linearly to none; (inf, inf) never."""
+
+    def __init__(
+        self,
+        n_images: int,
+        width: int,
+        height: int,
+        tile: int,
+        uniform_share: float,
+        fade: tuple[float, float] = (math.inf, math.inf),
+    ):
         self.n, self.width, self.height, self.tile = n_images, width, height, tile
-        self.uniform_share = uniform_share
+        self.uniform_share, self.fade = uniform_share, fade
+        self.drawn = 0  # rays drawn so far
         self.tiles_x, self.tiles_y = math.ceil(width / tile), math.ceil(height / tile)
         # Unvisited tiles start at 0; the first update sets every tile to that batch's mean
         # error, so the error-driven draws explore until the uniform ones have seen a tile.
         self.errors = torch.zeros(n_images * self.tiles_y * self.tiles_x)
         self.started = False
 
-    def draw(
-        self, n: int, generator: torch.Generator, weight: float = 1.0
-    ) -> tuple[torch.Tensor, ...]:
-        """``n`` pixels: image index, column and row, each (n,) long; ``weight`` scales the
-        error-driven share (the schedule's ``error_fade``)."""
-        n_err = 0 if not self.started else int(round(n * (1.0 - self.uniform_share) * weight))
+    def weight(self) -> float:
+        """The error-driven share's factor now: 1, falling to 0 over the ``fade`` epochs."""
+        epochs = self.drawn / (self.n * self.width * self.height)
+        start, end = self.fade
+        if epochs < start:
+            return 1.0
+        return 0.0 if epochs >= end else (end - epochs) / (end - start)
+
+    def draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+        """``n`` pixels: image index, column and row, each (n,) long."""
+        share = (1.0 - self.uniform_share) * self.weight()
+        n_err = 0 if not self.started else int(round(n * share))
+        self.drawn += n
         n_uni = n - n_err
         idx, cols, rows = uniform_pixels(n_uni, self.n, self.width, self.height, generator)
         if n_err == 0:
@@ -116,8 +136,9 @@ class ErrorMap:
         self.errors.scatter_reduce_(0, cell, error, reduce="mean", include_self=False)
 
     def state(self) -> dict:
-        return {"errors": self.errors.clone(), "started": self.started}
+        return {"errors": self.errors.clone(), "started": self.started, "drawn": self.drawn}
 
     def restore(self, state: dict) -> None:
         self.errors = state["errors"].clone()
         self.started = bool(state["started"])
+        self.drawn = int(state.get("drawn", 0))  # checkpoints before the fade have no count

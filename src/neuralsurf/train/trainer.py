@@ -111,7 +111,9 @@ class Trainer:
         s = self.scene
         error_map = None
         if cfg.pixel_sampling == "error":
-            error_map = ErrorMap(len(s), s.width, s.height, cfg.error_tile, cfg.error_uniform_share)
+            error_map = ErrorMap(
+                len(s), s.width, s.height, cfg.error_tile, cfg.error_uniform_share, cfg.error_fade
+            )
         g = self.group
         self.pixels = PixelSampler(
             cfg.rays_per_step, len(s), s.width, s.height, error_map, g.rank, g.world
@@ -197,7 +199,7 @@ class Trainer:
             or self.step % cfg.sampling.occupancy_every == 0
         ):
             occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
-        idx, pixels, keys, drawn = self.pixels.draw(self.step, self.generator, values.error_weight)
+        idx, pixels, keys, drawn = self.pixels.draw(self.step, self.generator)
         rays_o, rays_d = self.scene.rays(idx, pixels)
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
         idx_d, cols_d, rows_d = idx.to(self.device), *pixels.to(self.device).unbind(-1)
@@ -248,7 +250,7 @@ class Trainer:
             "eps": values.eps,
             "curvature_weight": values.curvature_weight,
             "cos_anneal": values.cos_anneal,
-            "error_weight": values.error_weight,
+            "error_weight": self.pixels.error_weight(),
             "occupancy": 1.0 if occupancy is None else occupancy.occupied.float().mean(),
             "sampled_rays": float(out.ray_index.numel()),
             "fault": float(fault),
