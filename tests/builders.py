@@ -305,8 +305,9 @@ class AnalyticSphere(nn.Module):
         self.feature_dim = feature_dim
         self.grid = None
 
-    def forward(self, x, level_mask=None):
-        return x.norm(dim=-1) - 0.5, x.new_zeros(x.shape[0], self.feature_dim)
+    def forward(self, x, level_mask=None, features=None):
+        n = x.shape[0] if features is None else features
+        return x.norm(dim=-1) - 0.5, x.new_zeros(n, self.feature_dim)
 
     def sdf(self, x, level_mask=None):
         return self.forward(x)[0]
