@@ -256,6 +256,13 @@ def fit(args, condition: str, out: Path) -> dict:
         proc = Proc(cmd)
         assert proc.finish() == 0, "\n".join(proc.lines)
         result["wall_s"] = time.perf_counter() - t0
+    elif condition == "server":  # the viewer running, no browser connected
+        proc = Proc([*cmd, "--viewer", "--port", "0"])
+        t0 = time.perf_counter()
+        rc = proc.finish()
+        result["wall_s"] = time.perf_counter() - t0
+        assert rc == 0, "\n".join(proc.lines)
+        result.update(viewer_counts(proc))
     elif condition.startswith("remote"):
         proc = Proc([*cmd, "--viewer", "--port", "0"])
         url = proc.wait_for(r"viewer: (http://\S+)").group(1)
@@ -387,9 +394,10 @@ def main() -> None:
     p.add_argument(
         "--conditions",
         default="none,idle,moving,remote-idle,remote-moving",
-        help="comma-separated: none, idle, moving (a browser on this machine), idle-nice, "
-        "moving-nice (that browser at nice 19), remote-idle, remote-moving (a client that "
-        "receives everything and draws nothing: a browser on another machine)",
+        help="comma-separated: none, server (the viewer without a browser), idle, moving (a "
+        "browser on this machine), idle-nice, moving-nice (that browser at nice 19), "
+        "remote-idle, remote-moving (a client that receives everything and draws nothing: a "
+        "browser on another machine)",
     )
     p.add_argument("--view", help="a finished run for the time to first image")
     p.add_argument("--screenshot", help="write a screenshot of the view there")
