@@ -386,7 +386,7 @@ class Viewer:
             image, depth = cv.image[rows, cols].copy(), cv.depth[rows, cols].copy()
         pushed = [time.perf_counter()]
 
-        def on_strip(s: Strip) -> None:  # inside the strip's slice
+        def on_strip(s: Strip) -> None:
             image[s.row0 : s.row1], depth[s.row0 : s.row1] = s.image, s.depth
             self.stats.strips += 1
             if partial and time.perf_counter() - pushed[0] >= PUSH_EVERY_S:
@@ -418,8 +418,7 @@ class Viewer:
         )
         if not done:
             return True
-        with self.slice():  # encoding the image would share a training step's cores
-            self._push(cv, image, depth)
+        self._push(cv, image, depth)
         cv.image, cv.depth, cv.key, cv.level = image, depth, key, level
         cv.model_version = version
         self.stats.renders += 1

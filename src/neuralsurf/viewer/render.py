@@ -88,8 +88,8 @@ def render_strips(
     chunk: int = 4096,
 ) -> bool:
     """Render a view (K (3, 3), c2w (4, 4) normalised) in strips of rows, each in its own
-    ``slice()`` with the model ``view()`` returns there; ``on_strip`` gets each strip, inside
-    the slice. Returns False when ``abandon()`` said so between strips."""
+    ``slice()`` with the model ``view()`` returns there; ``on_strip`` gets each strip. Returns
+    False when ``abandon()`` said so between strips."""
     rows = max(1, rays_per_strip // max(width, 1))
     for row0 in range(0, height, rows):
         if abandon():
@@ -115,11 +115,8 @@ def render_strips(
                 )
             finally:
                 v.model.train(was_training)
-            # In the slice too: whatever the viewer computes outside one runs beside a
-            # training step, on the cores that step is using.
-            img = colorize(mode, r.rgb, r.normal, r.depth, r.opacity, c2w)
-            strip = Strip(row0, row1, to_uint8(img), z_depth(r.depth, r.opacity, k, sim.scale))
-            on_strip(strip)
+        img = colorize(mode, r.rgb, r.normal, r.depth, r.opacity, c2w)
+        on_strip(Strip(row0, row1, to_uint8(img), z_depth(r.depth, r.opacity, k, sim.scale)))
     return True
 
 
