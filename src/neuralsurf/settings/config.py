@@ -45,12 +45,12 @@ class TrainConfig:
     """Tile size in pixels of the error map of ``pixel_sampling=error``."""
     error_uniform_share: float = setting(0.5, 0, 1)
     """Share of the rays of ``pixel_sampling=error`` drawn uniformly."""
-    error_fade: tuple[float, ...] = setting((0.75, 2.0), 0, 1000.0)
+    error_fade: tuple[float, ...] = setting((1000.0, 1000.0), 0, 1000.0)
     """Epochs (rays drawn / training pixels) between which the error-driven share of
-    ``pixel_sampling=error`` falls linearly to none. Until every pixel has been drawn about
-    once the map speeds learning up; later its weight on the hard pixels fits the training
-    views at the held-out ones' cost. A run that ends before the first value never fades
-    (15 minutes of DTU at 400 px: 0.6 epochs)."""
+    ``pixel_sampling=error`` falls linearly to none; the default (1000, 1000) never fades.
+    On DTU at 60 minutes (0.75, 2) gave 26.33 dB held-out against 25.17 without a fade: the
+    map's weight on the hard pixels fits the training views at the held-out ones' cost once
+    every pixel has been drawn about once; but the demo's torus lost half its accuracy."""
     downscale: int = setting(1, 1, 1024)
     """Integer image downscale factor."""
     seed: int = setting(0, 0, 9223372036854775807)

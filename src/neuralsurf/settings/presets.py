@@ -4,8 +4,7 @@
 - ``neuralangelo-fast``: our default for a 2-core CPU: 3000 schedule steps, or the schedule
   laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
   (``sampling.prune_weight``), half of each step's rays go where the colour error is
-  (``pixel_sampling``; fading to none between 0.75 and 2 epochs, ``error_fade``) and the
-  learning rate decays late. 10 minutes of Spot at 200 px: 4682
+  (``pixel_sampling``) and the learning rate decays late. 10 minutes of Spot at 200 px: 4682
   steps, Chamfer 0.0014; 15 minutes of DTU scan 24 at 400 px: 5562 steps, held-out PSNR 26.3 dB.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
