@@ -337,6 +337,78 @@ def fit(args, condition: str, out: Path) -> dict:
     return result
 
 
+def alternate(args) -> dict:
+    """One ``fit --viewer`` run whose remote client comes and goes: phases of
+    ``--phase-s`` seconds in the order of ``--alternate`` (none = no client connected), that
+    order ``--cycles`` times. Each client phase's it/s is compared with the client-less phases
+    just before and after it, in the same process at nearly the same steps, so neither the
+    drift between runs nor the change of speed along training enters the ratio."""
+    order = args.alternate.split(",")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        cmd = ["fit", args.data, "--downscale", str(args.downscale), "-o", str(out)]
+        cmd += ["--iterations", str(args.steps), "--quiet", "--no-mesh", "--viewer"]
+        cmd += ["--port", "0"]
+        for s in ("log_every=10", "val_every=0", "checkpoint_every=0", *args.set):
+            cmd += ["--set", s]
+        proc = Proc(cmd)
+        url = proc.wait_for(r"viewer: (http://\S+)").group(1)
+        orbit = orbit_of(args.data, args.downscale)
+        while last_step(out) < args.measure_from:
+            time.sleep(0.5)
+        phases = []
+        for condition in order * args.cycles:
+            client = None
+            if condition != "none":
+                client = RemoteClient(url, orbit, moving=condition.endswith("moving"))
+                client.start()
+            start, cpu0 = last_step(out), own_cpu_s()
+            time.sleep(args.phase_s)
+            phase = {"condition": condition, "steps": (start, last_step(out))}
+            phase["client_cpu_s"] = own_cpu_s() - cpu0
+            if client is not None:
+                phase["camera_moves"] = client.sent
+                client.close()
+            phases.append(phase)
+        assert proc.p.poll() is None, "training ended before the phases: raise --steps"
+        proc.p.send_signal(2)
+        proc.finish()
+        rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    rates = [(r["step"], r["it_per_s"]) for r in rows if "it_per_s" in r]
+    for ph in phases:
+        a, b = ph["steps"]
+        # Windows wholly inside the phase: the one spanning its start is left out.
+        inside = [v for s, v in rates if a + 10 < s <= b]
+        ph["it_per_s"] = len(inside) / sum(1 / v for v in inside) if inside else float("nan")
+    for k, ph in enumerate(phases):
+        if ph["condition"] == "none":
+            continue
+        near = [
+            phases[j]["it_per_s"]
+            for j in (k - 1, k + 1)
+            if 0 <= j < len(phases) and phases[j]["condition"] == "none"
+        ]
+        if near:
+            ph["ratio"] = ph["it_per_s"] / float(np.mean(near))
+    summary = {}
+    for c in dict.fromkeys(order):
+        ratios = [ph["ratio"] for ph in phases if ph["condition"] == c and "ratio" in ph]
+        if ratios:
+            summary[c] = {"ratios": ratios, "median": float(np.median(ratios))}
+    for ph in phases:
+        more = f" ({ph['ratio']:.1%})" if "ratio" in ph else ""
+        print(
+            f"{ph['condition']:>13}: steps {ph['steps'][0]}-{ph['steps'][1]}, "
+            f"{ph['it_per_s']:.2f} it/s{more}, client CPU {ph['client_cpu_s']:.2f} s"
+        )
+    for c, v in summary.items():
+        print(
+            f"{c}: median {v['median']:.1%} of the neighbouring phases without a client "
+            f"({', '.join(f'{r:.1%}' for r in v['ratios'])})"
+        )
+    return {"phases": phases, "summary": summary}
+
+
 def viewer_counts(proc: Proc) -> dict:
     """The images, strips and seconds the viewer reports at the end of a training."""
     m = re.search(
@@ -410,10 +482,22 @@ def main() -> None:
         "remote-idle, remote-moving (a client that receives everything and draws nothing: a "
         "browser on another machine)",
     )
+    p.add_argument(
+        "--alternate",
+        help="instead of one run per condition: one run with the viewer, whose remote client "
+        "comes and goes in this order of phases, e.g. none,remote-idle,none,remote-moving",
+    )
+    p.add_argument("--cycles", type=int, default=4, help="times --alternate's order is run")
+    p.add_argument("--phase-s", type=float, default=30.0, help="seconds per --alternate phase")
     p.add_argument("--view", help="a finished run for the time to first image")
     p.add_argument("--screenshot", help="write a screenshot of the view there")
     p.add_argument("--json")
     args = p.parse_args()
+    if args.alternate:
+        results = alternate(args)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+        return
     results: dict = {"fit": []}
     conditions = args.conditions.split(",")
     with tempfile.TemporaryDirectory() as tmp:
