@@ -412,7 +412,7 @@ def alternate(args) -> dict:
 def viewer_counts(proc: Proc) -> dict:
     """The images, strips and seconds the viewer reports at the end of a training."""
     m = re.search(
-        r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) slices",
+        r"viewer: (\d+) images \((\d+) strips\) in ([\d.]+) s .*\((\d+) jobs",
         "\n".join(proc.lines),
     )
     return {"images": int(m[1]), "strips": int(m[2]), "viewer_s": float(m[3])}

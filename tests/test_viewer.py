@@ -114,18 +114,22 @@ def test_z_depth_of_a_fronto_parallel_plane_is_constant():
 # -- the gate between training steps ------------------------------------------------------------
 
 
-def test_gate_lets_the_viewer_in_only_between_steps_and_within_its_share():
+def test_gate_runs_the_viewers_jobs_on_the_training_thread_between_steps_within_its_share():
     gate = StepGate(share=0.2, max_credit_s=0.05)
     stepping = threading.Event()
-    overlaps = []
+    seen = []  # (thread, during a step) of each job
     stop = threading.Event()
+    trainer = threading.get_ident()
+
+    def job() -> int:
+        seen.append((threading.get_ident(), stepping.is_set()))
+        time.sleep(0.004)
+        return len(seen)
 
     def viewer() -> None:
         try:
             while not stop.is_set():
-                with gate.slice():
-                    overlaps.append(stepping.is_set())
-                    time.sleep(0.004)
+                assert gate.run(job) >= 1
         except GateClosed:
             pass
 
@@ -142,20 +146,25 @@ def test_gate_lets_the_viewer_in_only_between_steps_and_within_its_share():
     gate.close()
     t.join(timeout=5)
     assert not t.is_alive()
-    assert overlaps and not any(overlaps), "a slice ran during a step"
-    # At most the share, plus one slice of overshoot (and sleep's slack); and not nothing.
+    assert seen and all(thread == trainer for thread, _ in seen), "a job ran off the trainer"
+    assert not any(during for _, during in seen), "a job ran during a step"
+    # At most the share, plus one job of overshoot (and sleep's slack); and not nothing.
     assert 0.05 * wall < gate.used_s <= 0.2 * wall + 0.02, (gate.used_s, wall)
+    assert gate.jobs == len(seen)
 
 
-def test_a_closed_gate_refuses_slices_and_serves_freely_while_paused():
+def test_a_closed_gate_refuses_jobs_and_serves_freely_while_paused():
     gate = StepGate(share=0.01)
     done = []
 
     def viewer() -> None:
         for _ in range(5):
-            with gate.slice():
-                time.sleep(0.01)
+            gate.run(lambda: time.sleep(0.01))
             done.append(1)
+        try:
+            gate.run(lambda: 1 / 0)
+        except ZeroDivisionError:
+            done.append("raised")  # a job's exception reaches the viewer, not the trainer
 
     t = threading.Thread(target=viewer)
     t.start()
@@ -163,14 +172,31 @@ def test_a_closed_gate_refuses_slices_and_serves_freely_while_paused():
     time.sleep(0.05)
     assert not done
     t_end = time.perf_counter() + 5
-    while len(done) < 5 and time.perf_counter() < t_end:
+    while len(done) < 6 and time.perf_counter() < t_end:
         gate.serve_for(0.05)  # paused: no budget
     t.join(timeout=5)
-    assert len(done) == 5
+    assert done == [1] * 5 + ["raised"]
     gate.close()
     with pytest.raises(GateClosed):
-        with gate.slice():
-            pass
+        gate.run(lambda: None)
+
+
+def test_closing_the_gate_releases_a_waiting_job():
+    gate = StepGate(share=0.5)
+    got = []
+
+    def viewer() -> None:
+        try:
+            gate.run(lambda: got.append("ran"))
+        except GateClosed:
+            got.append("closed")
+
+    t = threading.Thread(target=viewer)
+    t.start()
+    time.sleep(0.05)  # the job waits: no step has earned credit
+    gate.close()
+    t.join(timeout=5)
+    assert got == ["closed"]
 
 
 # -- rendering in strips ----------------------------------------------------------------------
@@ -398,7 +424,7 @@ def test_fit_with_a_browser_watching_trains_the_same_run(tmp_path, browser):
     out = "\n".join(proc.lines)
     assert rc == 0, out
     assert f"completed at step {steps}" in out
-    m = re.search(r"viewer: (\d+) images .* \((\d+) slices, (\d+) while training\)", out)
+    m = re.search(r"viewer: (\d+) images .* \((\d+) jobs, (\d+) while training\)", out)
     assert m and int(m.group(1)) >= 1 and int(m.group(3)) >= 1, out
 
     plain = tmp_path / "plain"

@@ -19,7 +19,6 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +28,7 @@ import viser.transforms as tf
 
 from neuralsurf.data.cameras import look_at
 from neuralsurf.data.scene import Scene
-from neuralsurf.viewer.gate import GateClosed
+from neuralsurf.viewer.gate import GateClosed, call
 from neuralsurf.viewer.geometry import (
     FAR,
     Similarity,
@@ -38,7 +37,7 @@ from neuralsurf.viewer.geometry import (
     up_direction,
     view_intrinsics,
 )
-from neuralsurf.viewer.render import ModelView, Strip, coarse_mesh, render_strips
+from neuralsurf.viewer.render import ModelView, Run, Strip, coarse_mesh, render_strips
 
 STILL_S = 0.25  # the camera counts as still after this long without a move
 PUSH_EVERY_S = 0.3  # a partly refined image is sent at most this often
@@ -127,9 +126,11 @@ class ViewerStats:
 class Viewer:
     """A viser server showing one model.
 
-    ``view()`` returns the model to draw; it is only called inside ``slice()`` (the training
-    gate's, or no gate for a finished run). ``scene``: the training cameras in the normalised
-    frame (None when the data cannot be read: the model alone is shown).
+    ``view()`` returns the model to draw; it is only called in a job given to ``run`` (the
+    training gate's :meth:`~neuralsurf.viewer.gate.StepGate.run`, or at once for a finished
+    run), and so is every other use of the model and the encoding of each image. ``scene``:
+    the training cameras in the normalised frame (None when the data cannot be read: the model
+    alone is shown).
     """
 
     def __init__(
@@ -142,12 +143,12 @@ class Viewer:
         max_side: int = 256,
         mesh_resolution: int = 96,
         rays_per_strip: int = 4096,
-        slice: Callable[[], AbstractContextManager] = nullcontext,
+        run: Run = call,
         device: torch.device | str = "cpu",
         title: str = "neuralsurf",
     ):
         self.view = view
-        self.slice = slice
+        self.run = run
         self.device = device
         self.to_world = np.asarray(to_world, np.float64)
         sim = Similarity.of(self.to_world)
@@ -414,7 +415,7 @@ class Viewer:
             self.rays_per_strip,
             on_strip,
             abandon,
-            self.slice,
+            self.run,
         )
         if not done:
             return True
@@ -433,7 +434,12 @@ class Viewer:
         return True
 
     def _push(self, cv: ClientView, image: np.ndarray, depth: np.ndarray) -> None:
-        cv.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90, depth=depth)
+        # Encoding the image and its depth is the viewer's work too: a job, within the share.
+        self.run(
+            lambda: cv.client.scene.set_background_image(
+                image, format="jpeg", jpeg_quality=90, depth=depth
+            )
+        )
         cv.shown_blank = False
 
     def _extract_mesh(self) -> None:
@@ -448,7 +454,7 @@ class Viewer:
             return v
 
         mesh = coarse_mesh(
-            view, res, self.to_world if self.world else np.eye(4), self.slice, self.device
+            view, res, self.to_world if self.world else np.eye(4), self.run, self.device
         )
         dt = time.perf_counter() - t0
         if len(mesh.faces) == 0:

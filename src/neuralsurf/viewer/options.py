@@ -79,5 +79,5 @@ def stop_training_viewer(tv) -> None:
     g, stats = tv.gate, tv.viewer.stats
     print(
         f"viewer: {stats.renders} images ({stats.strips} strips) in {g.used_s:.1f} s taken "
-        f"between steps ({g.slices} slices, {g.slices - tv.paused_slices} while training)"
+        f"between steps ({g.jobs} jobs, {g.jobs - tv.paused_jobs} while training)"
     )

@@ -1,13 +1,12 @@
 """What the viewer renders: a model (a finished run's or the live trainer's), seen from the
 browser's camera, strip by strip so that a render can be abandoned when the camera moves and
-so that training gives the model away only in short slices (:mod:`neuralsurf.viewer.gate`)."""
+so that training runs the viewer's work only in short jobs (:mod:`neuralsurf.viewer.gate`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import torch
@@ -17,6 +16,7 @@ from neuralsurf.mesh import Mesh, crop_to_sphere, extract_mesh, transform
 from neuralsurf.render.image import normal_to_image, render_view, to_uint8
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, SamplingConfig
+from neuralsurf.viewer.gate import call
 from neuralsurf.viewer.geometry import Similarity, strip_intrinsics, z_depth
 
 Mode = Literal["rgb", "normals", "depth"]
@@ -34,7 +34,10 @@ class ModelView:
     step: int
 
 
-Slice = Callable[[], AbstractContextManager]
+T = TypeVar("T")
+# How a piece of work on the model is run: on the spot (``gate.call``) or by the training
+# thread between steps (``StepGate.run``).
+Run = Callable[[Callable[[], T]], T]
 
 
 @dataclass
@@ -84,34 +87,37 @@ def render_strips(
     rays_per_strip: int,
     on_strip: Callable[[Strip], None],
     abandon: Callable[[], bool] = lambda: False,
-    slice: Slice = nullcontext,
+    run: Run = call,
     chunk: int = 4096,
 ) -> bool:
-    """Render a view (K (3, 3), c2w (4, 4) normalised) in strips of rows, each in its own
-    ``slice()`` with the model ``view()`` returns there; ``on_strip`` gets each strip. Returns
+    """Render a view (K (3, 3), c2w (4, 4) normalised) in strips of rows, each one job for
+    ``run`` with the model ``view()`` returns there; ``on_strip`` gets each strip. Returns
     False when ``abandon()`` said so between strips."""
     rows = max(1, rays_per_strip // max(width, 1))
+
+    def strip(row0: int, row1: int) -> Strip:
+        k = strip_intrinsics(K, row0)
+        v = view()
+        r = render_view(
+            v.model,
+            k,
+            c2w,
+            width,
+            row1 - row0,
+            v.state,
+            v.sampling,
+            v.background,
+            chunk=chunk,
+            occupancy=v.occupancy,
+        )
+        img = colorize(mode, r.rgb, r.normal, r.depth, r.opacity, c2w)
+        return Strip(row0, row1, to_uint8(img), z_depth(r.depth, r.opacity, k, sim.scale))
+
     for row0 in range(0, height, rows):
         if abandon():
             return False
         row1 = min(height, row0 + rows)
-        k = strip_intrinsics(K, row0)
-        with slice():
-            v = view()
-            r = render_view(
-                v.model,
-                k,
-                c2w,
-                width,
-                row1 - row0,
-                v.state,
-                v.sampling,
-                v.background,
-                chunk=chunk,
-                occupancy=v.occupancy,
-            )
-        img = colorize(mode, r.rgb, r.normal, r.depth, r.opacity, c2w)
-        on_strip(Strip(row0, row1, to_uint8(img), z_depth(r.depth, r.opacity, k, sim.scale)))
+        on_strip(run(lambda row0=row0, row1=row1: strip(row0, row1)))
     return True
 
 
@@ -119,18 +125,20 @@ def coarse_mesh(
     view: Callable[[], ModelView],
     resolution: int,
     to_world: np.ndarray,
-    slice: Slice = nullcontext,
+    run: Run = call,
     device: torch.device | str = "cpu",
 ) -> Mesh:
     """Marching cubes of the SDF over the bounding sphere's cube, cropped to the sphere and
-    mapped to world coordinates; each chunk of SDF queries runs in its own ``slice()``."""
+    mapped to world coordinates; each chunk of SDF queries is one job for ``run``."""
 
     def sdf(x: torch.Tensor) -> torch.Tensor:
-        with slice():
+        def job() -> torch.Tensor:
             v = view()
             return v.model.sdf.sdf(x, v.state.level_mask)
 
-    # Blocks of 32 cells keep each slice short (33^3 points).
+        return run(job)
+
+    # Blocks of 32 cells keep each job short (33^3 points).
     mesh = extract_mesh(
         sdf, ((-1.0,) * 3, (1.0,) * 3), resolution, block=32, progress=False, device=device
     )

@@ -2,8 +2,8 @@
 
 The trainer calls :meth:`TrainingViewer.between_steps` after every step (``Trainer.fit``'s
 ``between_steps``). Everything that touches the trainer happens there, on the training
-thread, while no step runs: saving a checkpoint, pausing (the hook blocks), and handing the
-model to the render thread for short slices within the time budget of the
+thread, while no step runs: saving a checkpoint, pausing (the hook blocks), and running the
+render thread's jobs on the model within the time budget of the
 :class:`~neuralsurf.viewer.gate.StepGate`. The model is never copied and never read while a
 step runs, so the training result is the same with and without the viewer.
 """
@@ -56,7 +56,7 @@ class TrainingViewer:
         self._last_refresh = 0.0
         self._last: dict = {}
         self.saved_at: list[int] = []
-        self.paused_slices = 0
+        self.paused_jobs = 0
         self.viewer = Viewer(
             self._view,
             trainer.scene.to_world.numpy(),
@@ -66,7 +66,7 @@ class TrainingViewer:
             max_side=max_side,
             mesh_resolution=64,
             rays_per_strip=1024,
-            slice=self.gate.slice,
+            run=self.gate.run,
             device=trainer.device,
             title=f"neuralsurf: training {trainer.run_dir.name}",
         )
@@ -122,7 +122,7 @@ class TrainingViewer:
         if self.paused:
             self._update_gui()
             print(f"viewer: training paused at step {trainer.step}", flush=True)
-            before = self.gate.slices
+            before = self.gate.jobs
             # A signal (Ctrl-C, SIGTERM) ends the pause: the trainer then stops and saves.
             while self.paused and not trainer.signalled:
                 self.gate.serve_for(0.1)
@@ -130,7 +130,7 @@ class TrainingViewer:
                     self._save_now()
                 if time.perf_counter() - self._last_gui >= GUI_EVERY_S:
                     self._update_gui()
-            self.paused_slices += self.gate.slices - before
+            self.paused_jobs += self.gate.jobs - before
             print(f"viewer: training resumed at step {trainer.step}", flush=True)
             self._update_gui()
         self.gate.between_steps()
@@ -165,7 +165,7 @@ class TrainingViewer:
             if levels:
                 parts.append(f"levels {m['active_levels']} / {levels}")
         g = self.gate
-        parts.append(f"viewer {g.used_s:.1f} s ({g.slices} slices)")
+        parts.append(f"viewer {g.used_s:.1f} s ({g.jobs} jobs)")
         self.text.content = " · ".join(parts)
         if len(self._steps) >= 2:
             x = np.asarray(self._steps)
@@ -173,6 +173,6 @@ class TrainingViewer:
             self.psnr_plot.data = (x, np.asarray(self._psnr))
 
     def close(self) -> None:
-        """Training has ended: no more slices; the server stops."""
+        """Training has ended: no more jobs; the server stops."""
         self.gate.close()
         self.viewer.close()
