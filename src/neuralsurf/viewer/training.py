@@ -21,7 +21,9 @@ from neuralsurf.viewer.app import Viewer
 from neuralsurf.viewer.gate import StepGate
 from neuralsurf.viewer.render import ModelView
 
-REFRESH_S = 3.0  # the render shows newer weights at most this often
+# The render shows newer weights at most this often: a still camera's full-size image costs
+# about 0.3 s of training's time on 2 cores, and the weights change every step.
+REFRESH_S = 10.0
 # Status text and curves are sent at most this often: each update redraws the page, which on
 # a browser without a GPU (software WebGL) costs a fair share of a core.
 GUI_EVERY_S = 2.0
@@ -41,7 +43,7 @@ class TrainingViewer:
         trainer: Trainer,
         host: str = "127.0.0.1",
         port: int = 8080,
-        share: float = 0.05,
+        share: float = 0.04,
         paused: bool = False,
         max_side: int = 192,
     ):
