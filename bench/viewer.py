@@ -337,6 +337,33 @@ def fit(args, condition: str, out: Path) -> dict:
     return result
 
 
+def thread_cpu(pid: int) -> dict[int, tuple[str, float, int]]:
+    """Each thread of ``pid``: (name, CPU seconds, minor page faults) so far."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            text = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        f = text.rsplit(")", 1)[1].split()
+        out[int(tid)] = (name, (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK"), int(f[7]))
+    return out
+
+
+def cpu_by_thread(before: dict, after: dict, pid: int) -> dict[str, float]:
+    """CPU seconds between two :func:`thread_cpu` readings, summed by thread name (the
+    process's first thread as ``main``), and the minor page faults of all of them."""
+    cpu: dict[str, float] = {}
+    faults = 0
+    for tid, (name, t, flt) in after.items():
+        _, t0, flt0 = before.get(tid, (name, 0.0, 0))
+        key = "main" if tid == pid else name
+        cpu[key] = round(cpu.get(key, 0.0) + t - t0, 2)
+        faults += flt - flt0
+    return {k: v for k, v in cpu.items() if v > 0} | {"minor_faults": faults}
+
+
 def alternate(args) -> dict:
     """One ``fit --viewer`` run whose remote client comes and goes: phases of
     ``--phase-s`` seconds in the order of ``--alternate`` (none = no client connected), that
@@ -362,10 +389,11 @@ def alternate(args) -> dict:
             if condition != "none":
                 client = RemoteClient(url, orbit, moving=condition.endswith("moving"))
                 client.start()
-            start, cpu0 = last_step(out), own_cpu_s()
+            start, cpu0, threads0 = last_step(out), own_cpu_s(), thread_cpu(proc.p.pid)
             time.sleep(args.phase_s)
             phase = {"condition": condition, "steps": (start, last_step(out))}
             phase["client_cpu_s"] = own_cpu_s() - cpu0
+            phase["cpu_s"] = cpu_by_thread(threads0, thread_cpu(proc.p.pid), proc.p.pid)
             if client is not None:
                 phase["camera_moves"] = client.sent
                 client.close()
@@ -373,6 +401,8 @@ def alternate(args) -> dict:
         assert proc.p.poll() is None, "training ended before the phases: raise --steps"
         proc.p.send_signal(2)
         proc.finish()
+        counts = viewer_counts(proc)
+        print(f"viewer: {counts}", flush=True)
         rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     rates = [(r["step"], r["it_per_s"]) for r in rows if "it_per_s" in r]
     for ph in phases:
@@ -399,14 +429,15 @@ def alternate(args) -> dict:
         more = f" ({ph['ratio']:.1%})" if "ratio" in ph else ""
         print(
             f"{ph['condition']:>13}: steps {ph['steps'][0]}-{ph['steps'][1]}, "
-            f"{ph['it_per_s']:.2f} it/s{more}, client CPU {ph['client_cpu_s']:.2f} s"
+            f"{ph['it_per_s']:.2f} it/s{more}, client CPU {ph['client_cpu_s']:.2f} s, "
+            f"training process {ph['cpu_s']}"
         )
     for c, v in summary.items():
         print(
             f"{c}: median {v['median']:.1%} of the neighbouring phases without a client "
             f"({', '.join(f'{r:.1%}' for r in v['ratios'])})"
         )
-    return {"phases": phases, "summary": summary}
+    return {"phases": phases, "summary": summary, "viewer": counts}
 
 
 def viewer_counts(proc: Proc) -> dict:

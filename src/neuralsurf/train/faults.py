@@ -9,11 +9,9 @@ once per step.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable, Iterable
 
 import torch
-from tqdm import tqdm
 
 from neuralsurf.distributed import Group
 from neuralsurf.errors import NeuralsurfError
@@ -51,23 +49,19 @@ class FaultPolicy:
         step: int,
         fault: bool,
         roll_back: Callable[[], int],
-        log: Callable[[dict], None],
-        say: bool,
+        warn: Callable[[dict, str], None],
     ) -> bool:
         """Handle step ``step``'s outcome; True when it was a fault (the step counts for
-        nothing). ``roll_back`` restores the last checkpoint and returns its step; ``log``
-        writes a row of ``log.jsonl``; ``say``: print the warnings (the main process)."""
+        nothing). ``roll_back`` restores the last checkpoint and returns its step; ``warn``
+        writes a row of ``log.jsonl`` and prints a warning (:meth:`RunFolder.warn`)."""
         if not fault:
             self.in_a_row = 0
             return False
         self.in_a_row += 1
-        log({"step": step, "fault": "non-finite loss or gradient", "run": self.in_a_row})
-        if say:
-            tqdm.write(
-                f"warning: step {step}: non-finite loss or gradient, step skipped "
-                f"({self.in_a_row} in a row)",
-                file=sys.stderr,
-            )
+        warn(
+            {"step": step, "fault": "non-finite loss or gradient", "run": self.in_a_row},
+            f"step {step}: non-finite loss or gradient, step skipped ({self.in_a_row} in a row)",
+        )
         if self.in_a_row < self.patience:
             return True
         if self.rollbacks >= self.max_rollbacks:
@@ -80,11 +74,9 @@ class FaultPolicy:
         self.lr_scale *= self.lr_factor
         self.rollbacks += 1
         self.in_a_row = 0
-        log({"step": back_to, "rollback_from": step, "lr_scale": self.lr_scale})
-        if say:
-            tqdm.write(
-                f"warning: rolled back from step {step} to the checkpoint of step {back_to}; "
-                f"learning rate x{self.lr_scale:g}",
-                file=sys.stderr,
-            )
+        warn(
+            {"step": back_to, "rollback_from": step, "lr_scale": self.lr_scale},
+            f"rolled back from step {step} to the checkpoint of step {back_to}; learning rate "
+            f"x{self.lr_scale:g}",
+        )
         return True

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -77,6 +78,12 @@ class RunFolder:
             raise NeuralsurfError(
                 f"cannot write {where(self.path / LOG)}: {problem(exc)}"
             ) from None
+
+    def warn(self, row: dict, text: str) -> None:
+        """A warning: its row of ``log.jsonl`` and, on the main process, a line on stderr."""
+        self.log(row)
+        if self.main:
+            tqdm.write(f"warning: {text}", file=sys.stderr)
 
     def curves(self, metrics: dict[str, float], step: int) -> None:
         """A logged step's numbers, as TensorBoard scalars ``train/NAME``."""

@@ -11,7 +11,6 @@ torchrun every process renders its share of the step's rays and rank 0 alone wri
 from __future__ import annotations
 
 import random
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -294,10 +293,8 @@ class Trainer:
     def _watch(self, watch: SurfaceWatch) -> None:
         """A warning when the surface has vanished or stopped moving (main process)."""
         mask = self.current_state().level_mask
-        warning = watch.check(self.step, lambda x: self.model.sdf.sdf(x, mask), self.device)
-        if warning:
-            self.folder.log({"step": self.step, "warning": warning})
-            tqdm.write(f"warning: {warning}", file=sys.stderr)
+        if text := watch.check(self.step, lambda x: self.model.sdf.sdf(x, mask), self.device):
+            self.folder.warn({"step": self.step, "warning": text}, text)
 
     def fit(
         self,
@@ -344,9 +341,7 @@ class Trainer:
                     steps.tick()
                     stepped = self.step
                     fault = bool(metrics.pop("fault"))
-                    if self.faults.after_step(
-                        self.step, fault, self.roll_back, self.folder.log, main
-                    ):
+                    if self.faults.after_step(self.step, fault, self.roll_back, self.folder.warn):
                         steps.moved(self.schedule_step(), restarted=self.step < stepped)
                         continue
                     if main:

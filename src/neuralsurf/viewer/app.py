@@ -218,7 +218,8 @@ class Viewer:
                 wxyz=tf.SO3.from_matrix(rot).wxyz,
                 position=pos,
             )
-            f.on_click(self._jump_to(CameraState(rot, pos, fov, scene.width / scene.height)))
+            cam = CameraState(rot, pos, fov, scene.width / scene.height)
+            f.on_click(lambda event, cam=cam: self._place(event.client, cam))
             self.frustums.append(f)
         self.home = home_camera(centres, self.sim.translation, self.up, fov)
 
@@ -231,12 +232,6 @@ class Viewer:
             except Exception as exc:  # a missing image file must not stop the viewer
                 print(f"viewer: no thumbnail for camera {i}: {exc}")
                 return
-
-    def _jump_to(self, cam: CameraState):
-        def jump(event) -> None:
-            self._place(event.client, cam)
-
-        return jump
 
     def _place(self, client: viser.ClientHandle, cam: CameraState) -> None:
         forward = cam.rotation[:, 2]
