@@ -245,19 +245,27 @@ def close_notice(page) -> None:
         time.sleep(0.1)
 
 
-def it_per_s(run: Path, measure_from: int) -> float:
-    """Wall-clock it/s over the logged windows after ``measure_from`` (equal windows of
-    log_every steps, so the rate of all of them is the harmonic mean)."""
+def it_per_s(run: Path, measure_from: int, upto: float = math.inf) -> float:
+    """Wall-clock it/s over the logged windows ending after ``measure_from`` and at most at
+    ``upto`` (equal windows of log_every steps, so the rate of all of them is the harmonic
+    mean); nan when there are none."""
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
-    rates = [r["it_per_s"] for r in rows if "it_per_s" in r and r["step"] > measure_from]
-    return len(rates) / sum(1 / r for r in rates)
+    rates = [r["it_per_s"] for r in rows if "it_per_s" in r and measure_from < r["step"] <= upto]
+    return len(rates) / sum(1 / r for r in rates) if rates else float("nan")
 
 
-def fit(args, condition: str, out: Path) -> dict:
+def fit_command(args, out: Path) -> list[str]:
+    """``neuralsurf fit`` for the bench: no validation renders or checkpoints, logged every
+    10 steps, no mesh."""
     cmd = ["fit", args.data, "--downscale", str(args.downscale), "-o", str(out)]
     cmd += ["--iterations", str(args.steps), "--quiet", "--no-mesh"]
     for s in ("log_every=10", "val_every=0", "checkpoint_every=0", *args.set):
         cmd += ["--set", s]
+    return cmd
+
+
+def fit(args, condition: str, out: Path) -> dict:
+    cmd = fit_command(args, out)
     result: dict = {"condition": condition}
     if condition == "none":
         t0 = time.perf_counter()
@@ -373,12 +381,7 @@ def alternate(args) -> dict:
     order = args.alternate.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
-        cmd = ["fit", args.data, "--downscale", str(args.downscale), "-o", str(out)]
-        cmd += ["--iterations", str(args.steps), "--quiet", "--no-mesh", "--viewer"]
-        cmd += ["--port", "0"]
-        for s in ("log_every=10", "val_every=0", "checkpoint_every=0", *args.set):
-            cmd += ["--set", s]
-        proc = Proc(cmd)
+        proc = Proc([*fit_command(args, out), "--viewer", "--port", "0"])
         url = proc.wait_for(r"viewer: (http://\S+)").group(1)
         orbit = orbit_of(args.data, args.downscale)
         while last_step(out) < args.measure_from:
@@ -403,13 +406,10 @@ def alternate(args) -> dict:
         proc.finish()
         counts = viewer_counts(proc)
         print(f"viewer: {counts}", flush=True)
-        rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-    rates = [(r["step"], r["it_per_s"]) for r in rows if "it_per_s" in r]
-    for ph in phases:
-        a, b = ph["steps"]
-        # Windows wholly inside the phase: the one spanning its start is left out.
-        inside = [v for s, v in rates if a + 10 < s <= b]
-        ph["it_per_s"] = len(inside) / sum(1 / v for v in inside) if inside else float("nan")
+        for ph in phases:
+            a, b = ph["steps"]
+            # Windows wholly inside the phase: the one spanning its start is left out.
+            ph["it_per_s"] = it_per_s(out, a + 10, b)
     for k, ph in enumerate(phases):
         if ph["condition"] == "none":
             continue

@@ -21,8 +21,8 @@ from neuralsurf.viewer.app import Viewer
 from neuralsurf.viewer.gate import StepGate
 from neuralsurf.viewer.render import ModelView
 
-# The render shows newer weights at most this often: a still camera's full-size image costs
-# about 0.3 s of training's time on 2 cores, and the weights change every step.
+# The render shows newer weights at most this often: the weights change every step, and a
+# still camera's full-size image is rendered again each time (192 px: 37k rays).
 REFRESH_S = 10.0
 # Status text and curves are sent at most this often: each update redraws the page, which on
 # a browser without a GPU (software WebGL) costs a fair share of a core.
