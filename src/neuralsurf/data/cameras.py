@@ -52,15 +52,14 @@ def undistort(xy_d: torch.Tensor, dist: torch.Tensor, iterations: int = 10) -> t
         r2 = x * x + y * y
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
         d_radial = k1 + r2 * (2 * k2 + r2 * (3 * k3 + r2 * 4 * k4))  # d radial / d r2
-        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xy_d[..., 0]
-        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xy_d[..., 1]
+        fx, fy = (distort(xy, dist) - xy_d).unbind(-1)
+        # The Jacobian of distort is symmetric: d xd / dy = d yd / dx = fxy.
         fx_x = radial + 2 * x * x * d_radial + 2 * p1 * y + 6 * p2 * x
-        fx_y = 2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y
-        fy_x = 2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y
+        fxy = 2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y
         fy_y = radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x
-        det = fx_x * fy_y - fx_y * fy_x
-        step_x = (fx * fy_y - fy * fx_y) / det
-        step_y = (fy * fx_x - fx * fy_x) / det
+        det = fx_x * fy_y - fxy * fxy
+        step_x = (fx * fy_y - fy * fxy) / det
+        step_y = (fy * fx_x - fx * fxy) / det
         xy = xy - torch.stack([step_x, step_y], -1)
     return xy
 

@@ -63,7 +63,7 @@ class Normalization:
             )
         m = np.eye(4)
         m[:3, :3] *= radius
-        m[:3, 3] = np.asarray(center, dtype=np.float64)
+        m[:3, 3] = center
         return Normalization(rule, m, detail)
 
 

@@ -96,12 +96,8 @@ def _model_ext(folder: Path) -> str | None:
 
 def find_model(path: Path) -> Path | None:
     """The model folder of a project (``sparse/0``, ``sparse``) or ``path`` itself, or None."""
-    if not path.is_dir():
-        return None
-    for folder in (path / "sparse" / "0", path / "sparse", path):
-        if _model_ext(folder) is not None:
-            return folder
-    return None
+    folders = (path / "sparse" / "0", path / "sparse", path)
+    return next((folder for folder in folders if _model_ext(folder) is not None), None)
 
 
 def detect(path: Path) -> bool:
@@ -109,10 +105,9 @@ def detect(path: Path) -> bool:
 
 
 def _images_dir(path: Path, model_dir: Path) -> Path:
-    if model_dir != path:
-        candidates = [path / "images"]
-    else:
-        candidates = [path / "images", path.parent / "images"]
+    candidates = [path / "images"]
+    if model_dir == path:
+        candidates.append(path.parent / "images")
         if path.parent.name == "sparse":
             candidates.append(path.parent.parent / "images")
     found = next((c for c in candidates if c.is_dir()), None)
@@ -406,7 +401,6 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
     if model.num_points3D() == 0:
         notes.append(f"{where(model_dir)}: the model has no 3D points")
 
-    intrinsics: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     Ks, c2ws, dists, paths, labels = [], [], [], [], []
     sizes: dict[tuple[int, int], int] = {}
     for im in images:
@@ -417,8 +411,7 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
                 f"{cameras_file} does not have"
             )
         cam = model.cameras[im.camera_id]
-        if cam.camera_id not in intrinsics:
-            intrinsics[cam.camera_id] = camera_intrinsics(cam, cameras_file)
+        K, dist = camera_intrinsics(cam, cameras_file)
         sizes.setdefault((cam.width, cam.height), cam.camera_id)
         qvec = np.roll(im.cam_from_world().rotation.quat, 1)  # w x y z, as the file has it
         if not np.all(np.isfinite(qvec)) or np.linalg.norm(qvec) < 1e-12:
@@ -428,7 +421,6 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
         image_path = image_root / im.name
         if not image_path.is_file():
             raise NeuralsurfError(f"{label}: no such file {where(image_path)}")
-        K, dist = intrinsics[cam.camera_id]
         Ks.append(K)
         dists.append(dist)
         c2ws.append(c2w(im))
@@ -441,7 +433,6 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
         )
     ((width, height),) = sizes
     dist = np.stack(dists)
-    points = points_xyz(model) if model.num_points3D() else None
     return Capture(
         format="colmap",
         root=path,
@@ -453,7 +444,7 @@ def load(path: Path, images_dir: Path | None = None) -> Capture:
         width=width,
         height=height,
         distortion=dist if np.any(dist != 0) else None,
-        points=points,
+        points=points_xyz(model) if model.num_points3D() else None,
         frame_labels=labels,
         notes=notes,
     )

@@ -40,9 +40,7 @@ def read_image(path: Path, context: str | None = None) -> np.ndarray:
                 arr = np.asarray(im, dtype=np.float32) / 255.0
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise NeuralsurfError(f"cannot read image {label}: not a readable image ({exc})") from None
-    if arr.ndim == 2:
-        arr = arr[:, :, None]
-    return arr
+    return arr[:, :, None] if arr.ndim == 2 else arr
 
 
 def _alpha(im: Image.Image) -> bool:

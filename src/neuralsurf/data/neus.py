@@ -117,7 +117,6 @@ def load(path: Path) -> Capture:
             f"(world_mat_{unused[0]}{', ...' if len(unused) > 1 else ''})"
         )
     images = [by_number[i] for i in numbers]
-    n = len(images)
     mask_paths = None
     mask_dir = path / "mask"
     if mask_dir.is_dir():
@@ -126,7 +125,7 @@ def load(path: Path) -> Capture:
         if lacking:
             raise NeuralsurfError(
                 f"{where(mask_dir)}: no mask for image '{by_number[lacking[0]].name}' "
-                f"(view {lacking[0]}; {len(masks)} masks for {n} images)"
+                f"(view {lacking[0]}; {len(masks)} masks for {len(images)} images)"
             )
         extra = sorted(set(masks) - set(numbers))
         if extra:
@@ -135,8 +134,7 @@ def load(path: Path) -> Capture:
                 f"image in {where(image_dir)}"
             )
         mask_paths = [masks[i] for i in numbers]
-    first = read_image(images[0], f"view {numbers[0]} of {cam_file.name}")
-    height, width = first.shape[:2]
+    height, width = read_image(images[0], f"view {numbers[0]} of {cam_file.name}").shape[:2]
 
     # Every view of a NeuS capture carries the same scale matrix; take the first view's.
     scale_key = next((k for k in (f"scale_mat_{numbers[0]}", "scale_mat_0") if k in cams), None)

@@ -130,17 +130,13 @@ def select_split(capture: Capture, split: Split, holdout_every: int) -> tuple[li
             rule += f" (the format's splits: {', '.join(sorted(capture.splits))})"
         return list(range(n)), rule
     if capture.splits:
-        if split not in capture.splits:
-            name = "val" if split == "test" and "val" in capture.splits else None
-            if name is None:
-                raise NeuralsurfError(
-                    f"{where(capture.root)}: the capture has no '{split}' split "
-                    f"(it has {', '.join(sorted(capture.splits))})"
-                )
-            split_name = name
-        else:
-            split_name = split
-        return capture.splits[split_name], f"the format's own '{split_name}' split"
+        name = "val" if split == "test" and split not in capture.splits else split
+        if name not in capture.splits:
+            raise NeuralsurfError(
+                f"{where(capture.root)}: the capture has no '{split}' split "
+                f"(it has {', '.join(sorted(capture.splits))})"
+            )
+        return capture.splits[name], f"the format's own '{name}' split"
     if holdout_every <= 0:
         raise NeuralsurfError(f"holdout_every must be positive, got {holdout_every}")
     test = [i for i in range(n) if i % holdout_every == 0]
@@ -177,16 +173,13 @@ def build_scene(
             f"{where(capture.root)}: {len(capture.mask_paths)} masks for "
             f"{len(capture.names)} images (every image needs a mask)"
         )
-    to_world = norm.to_world
-    inv = np.linalg.inv(to_world)
-    scale = np.cbrt(np.linalg.det(to_world[:3, :3]))
+    inv = np.linalg.inv(norm.to_world)
     c2w = np.stack([inv @ capture.c2w[i] for i in idx])
-    c2w[:, :3, :3] *= scale  # undo the similarity's scale: rotations stay orthonormal
+    c2w[:, :3, :3] *= norm.radius  # undo the similarity's scale: rotations stay orthonormal
     K = capture.K[idx].copy()
     K[:, :2, :] /= downscale
     width, height = capture.width // downscale, capture.height // downscale
     labels = capture.frame_labels or [f"frame {i}" for i in range(len(capture.names))]
-    is_rgba = capture.pixels is None
     has_masks = capture.mask_paths is not None or capture.pixel_masks
     background = capture.background
 
@@ -224,7 +217,7 @@ def build_scene(
         return np.ascontiguousarray(rgb), mask
 
     notes = list(capture.notes)
-    if is_rgba and capture.image_paths:
+    if capture.pixels is None and capture.image_paths:
         # One rule for the whole capture (every split), from the images' headers: with alpha
         # in every image the alpha is the mask and the background is known; with alpha in
         # only some, each RGBA image is still composited on the background colour, but there
@@ -247,7 +240,7 @@ def build_scene(
         image_names=[capture.names[i] for i in idx],
         K=torch.from_numpy(K).float(),
         c2w=torch.from_numpy(c2w).float(),
-        to_world=torch.from_numpy(to_world).float(),
+        to_world=torch.from_numpy(norm.to_world).float(),
         width=width,
         height=height,
         distortion=None

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from neuralsurf.data.cameras import camera_rays, look_at
 from neuralsurf.data.capture import Capture, Normalization
@@ -47,20 +48,6 @@ class SyntheticShape:
     description: str
     sdf: PointFunction  # (P, 3) -> (P,), negative inside, |grad| = 1 away from creases
     color: PointFunction  # (P, 3) -> (P, 3) albedo in [0, 1]
-
-
-def _rotation(rx: float, rz: float) -> torch.Tensor:
-    """Rotation by ``rx`` degrees about x, then ``rz`` degrees about z: (3, 3) float64."""
-    a, b = math.radians(rx), math.radians(rz)
-    mx = torch.tensor(
-        [[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]],
-        dtype=torch.float64,
-    )
-    mz = torch.tensor(
-        [[math.cos(b), -math.sin(b), 0], [math.sin(b), math.cos(b), 0], [0, 0, 1]],
-        dtype=torch.float64,
-    )
-    return mz @ mx
 
 
 def _sphere_sdf(p: torch.Tensor, center=(0.0, 0.0, 0.0), radius: float = 0.5) -> torch.Tensor:
@@ -100,25 +87,8 @@ def _bands(directions, frequency: float, phases) -> PointFunction:
     return color
 
 
-_TORUS_TILT = _rotation(28.0, 17.0)
-
-
-def _sphere() -> SyntheticShape:
-    return SyntheticShape(
-        "sphere",
-        "sphere of radius 0.5 at the origin",
-        _sphere_sdf,
-        _bands([(1, 0.2, 0), (0, 1, 0.3), (0.3, 0, 1)], 2.0, (0.0, 1.3, 2.6)),
-    )
-
-
-def _torus() -> SyntheticShape:
-    return SyntheticShape(
-        "torus",
-        "torus R=0.45 r=0.15 at the origin, axis tilted 28 deg about x and 17 deg about z",
-        lambda p: _torus_sdf(p, _TORUS_TILT, 0.45, 0.15),
-        _bands([(1, 0.5, 0), (0.2, 1, 0.5), (0.5, 0, 1)], 2.5, (0.4, 2.0, 3.5)),
-    )
+# Rotation by 28 degrees about x, then 17 degrees about z (extrinsic "xz"): (3, 3) float64.
+_TORUS_TILT = torch.from_numpy(Rotation.from_euler("xz", (28.0, 17.0), degrees=True).as_matrix())
 
 
 def _thin_sdf(p: torch.Tensor) -> torch.Tensor:
@@ -128,19 +98,28 @@ def _thin_sdf(p: torch.Tensor) -> torch.Tensor:
     return torch.minimum(torch.minimum(body, plate), rod)
 
 
-def _thin() -> SyntheticShape:
-    return SyntheticShape(
-        "thin",
-        "sphere r=0.32 on a 0.04-thick plate 1.2 x 0.84, with a rod of diameter 0.04",
-        _thin_sdf,
-        _bands([(1, 0.3, 0.2), (0.3, 1, 0), (0, 0.4, 1)], 3.0, (1.0, 0.2, 4.0)),
+_SHAPES: dict[str, SyntheticShape] = {
+    s.name: s
+    for s in (
+        SyntheticShape(
+            "sphere",
+            "sphere of radius 0.5 at the origin",
+            _sphere_sdf,
+            _bands([(1, 0.2, 0), (0, 1, 0.3), (0.3, 0, 1)], 2.0, (0.0, 1.3, 2.6)),
+        ),
+        SyntheticShape(
+            "torus",
+            "torus R=0.45 r=0.15 at the origin, axis tilted 28 deg about x and 17 deg about z",
+            lambda p: _torus_sdf(p, _TORUS_TILT, 0.45, 0.15),
+            _bands([(1, 0.5, 0), (0.2, 1, 0.5), (0.5, 0, 1)], 2.5, (0.4, 2.0, 3.5)),
+        ),
+        SyntheticShape(
+            "thin",
+            "sphere r=0.32 on a 0.04-thick plate 1.2 x 0.84, with a rod of diameter 0.04",
+            _thin_sdf,
+            _bands([(1, 0.3, 0.2), (0.3, 1, 0), (0, 0.4, 1)], 3.0, (1.0, 0.2, 4.0)),
+        ),
     )
-
-
-_SHAPES: dict[str, Callable[[], SyntheticShape]] = {
-    "sphere": _sphere,
-    "torus": _torus,
-    "thin": _thin,
 }
 
 
@@ -190,7 +169,7 @@ def parse(spec: str) -> tuple[str, SyntheticOptions]:
 def shape(name: str) -> SyntheticShape:
     """The exact shape of scene ``name`` (options after ``?`` are accepted and ignored)."""
     base, _ = parse(name.removeprefix("synthetic:"))
-    return _SHAPES[base]()
+    return _SHAPES[base]
 
 
 def fibonacci_cameras(views: int, distance: float, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -285,7 +264,7 @@ def render(
 def capture(name: str) -> Capture:
     """The capture of built-in scene ``name`` (``sphere``, ``torus``, ``thin``, with options)."""
     base, opts = parse(name)
-    geometry = _SHAPES[base]()
+    geometry = _SHAPES[base]
     focal = 0.5 * opts.size / math.tan(math.radians(opts.fov) / 2)
     K = np.tile(
         np.array([[focal, 0, opts.size / 2], [0, focal, opts.size / 2], [0, 0, 1.0]]),

@@ -87,17 +87,17 @@ def _resolve_image(root: Path, file_path: object, label: str) -> Path:
 def _intrinsics(
     top: dict, frame: dict, label: str, image_path: Path
 ) -> tuple[np.ndarray, int, int, np.ndarray]:
-    def get(key: str) -> float | None:
+    def get(key: str, default: float | None = None) -> float | None:
         v = _number(frame, key, label)
-        return v if v is not None else _number(top, key, label)
+        v = _number(top, key, label) if v is None else v
+        return default if v is None else v
 
     w, h = get("w"), get("h")
     for key, v in (("w", w), ("h", h)):
         if v is not None and not 1 <= v < 1e6:
             raise NeuralsurfError(f"{label}: '{key}' must be a positive image size, got {v:g}")
     if w is None or h is None:
-        arr = read_image(image_path, label)
-        h, w = arr.shape[:2]
+        h, w = read_image(image_path, label).shape[:2]
     fx, fy = get("fl_x"), get("fl_y")
     angle_x, angle_y = get("camera_angle_x"), get("camera_angle_y")
     for key, angle in (("camera_angle_x", angle_x), ("camera_angle_y", angle_y)):
@@ -113,11 +113,9 @@ def _intrinsics(
     fy = fx if fy is None else fy
     if fx <= 0 or fy <= 0:
         raise NeuralsurfError(f"{label}: focal length must be positive, got {fx}, {fy}")
-    cx, cy = get("cx"), get("cy")
-    cx = w / 2 if cx is None else cx
-    cy = h / 2 if cy is None else cy
+    cx, cy = get("cx", w / 2), get("cy", h / 2)
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-    dist = np.array([get(k) or 0.0 for k in ("k1", "k2", "k3", "k4", "p1", "p2")])
+    dist = np.array([get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")])
     return K, int(round(w)), int(round(h)), dist
 
 
@@ -129,9 +127,8 @@ def load(path: Path) -> Capture:
     elif (path / SPLIT_FILES["train"]).is_file():
         root = path
         files = {s: path / f for s, f in SPLIT_FILES.items() if (path / f).is_file()}
-        if "test" not in files and "val" in files:
-            files["test"] = files.pop("val")
-        files.pop("val", None)
+        if "val" in files:  # the test split, when there is no test file
+            files.setdefault("test", files.pop("val"))
     else:
         root = path
         files = {"all": path / "transforms.json"}
@@ -146,8 +143,6 @@ def load(path: Path) -> Capture:
     for split, file in files.items():
         data = _read_json(file)
         region = region or _sphere(data, file)
-        if "aabb_scale" in data and ngp_file is None:
-            ngp_file = (data, file)
         start = len(names)
         for i, frame in enumerate(data["frames"]):
             label = f"frame {i} of {file.name}"
@@ -173,11 +168,8 @@ def load(path: Path) -> Capture:
             _camera_model(frame.get("camera_model", data.get("camera_model")), file, label)
             K, w, h, dist = _intrinsics(data, frame, f"{where(file)}: {label}", image_path)
             sizes.add((w, h))
-            names.append(
-                Path(str(frame["file_path"])).name
-                if split == "all"
-                else f"{split}/{Path(str(frame['file_path'])).name}"
-            )
+            name = Path(frame["file_path"]).name  # a non-empty string: _resolve_image checked
+            names.append(name if split == "all" else f"{split}/{name}")
             paths.append(image_path)
             Ks.append(K)
             c2ws.append(opengl_to_opencv(m))
@@ -186,6 +178,7 @@ def load(path: Path) -> Capture:
         if split != "all":
             splits[split] = list(range(start, len(names)))
         if "aabb_scale" in data:
+            ngp_file = ngp_file or (data, file)
             notes.append(
                 f"aabb_scale {data['aabb_scale']}: the scene extends past the region of "
                 "interest (unbounded background)"

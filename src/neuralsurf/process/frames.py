@@ -128,20 +128,16 @@ def read_folder(
             raise NeuralsurfError(f"cannot read image {where(p)}: {exc}") from None
         names.append(f"{p.stem}.png")
         sizes.setdefault(size, []).append(p.name)
-    _check_one_size(sizes, where(folder))
-    width, height = next(iter(sizes), (0, 0))
-    return Frames(out, names, [p.name for p in paths], width, height, from_video=False)
-
-
-def _check_one_size(sizes: dict[tuple[int, int], list[str]], source: str) -> None:
     if len(sizes) > 1:
         listed = ", ".join(
             f"{w}x{h} ({len(n)}, e.g. '{n[0]}')" for (w, h), n in sorted(sizes.items())
         )
         raise NeuralsurfError(
-            f"{source}: the images have different sizes after rotating them upright: {listed}; "
-            "neuralsurf needs one size (one camera) — crop or leave out the odd ones"
+            f"{where(folder)}: the images have different sizes after rotating them upright: "
+            f"{listed}; neuralsurf needs one size (one camera) — crop or leave out the odd ones"
         )
+    width, height = next(iter(sizes), (0, 0))
+    return Frames(out, names, [p.name for p in paths], width, height, from_video=False)
 
 
 def _decode(path: Path) -> tuple[dict, Iterator[bytes]]:

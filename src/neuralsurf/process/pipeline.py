@@ -219,16 +219,15 @@ def match_masks(mask_dir: Path, frames: frames_io.Frames) -> list[Path]:
         raise NeuralsurfError(f"--masks {where(mask_dir)} is not a folder")
     files = frames_io.list_images(mask_dir)
     by_stem = {p.stem: p for p in files}
-    found = []
-    for name, source in zip(frames.names, frames.sources, strict=True):
-        stem = Path(name).stem
-        found.append(by_stem.get(stem) or by_stem.get(Path(source).stem))
-    if all(p is not None for p in found):
+    found = [
+        by_stem.get(Path(name).stem) or by_stem.get(Path(source).stem)
+        for name, source in zip(frames.names, frames.sources, strict=True)
+    ]
+    if all(found):
         return found
-    if not any(p is not None for p in found) and not frames.from_video and frames.names:
-        if len(files) >= len(frames.names):
-            # Like NeuS data (image/000000.png with mask/000.png): pair the sorted lists.
-            return files[: len(frames.names)]
+    if not any(found) and not frames.from_video and 0 < len(frames.names) <= len(files):
+        # Like NeuS data (image/000000.png with mask/000.png): pair the sorted lists.
+        return files[: len(frames.names)]
     missing = next(n for n, p in zip(frames.sources, found, strict=True) if p is None)
     raise NeuralsurfError(
         f"--masks {where(mask_dir)}: no mask for '{missing}' ({len(files)} masks for "
@@ -403,22 +402,25 @@ def _run(
     stages.finish()
 
     stages.start("output", where(output))
-    result = _write_output(partial, work, options, stages, notes, frames, matcher, output)
+    names, sphere = _write_output(partial, work, options)
     shutil.rmtree(work)
     stages.finish()
-    return result
+    return ProcessResult(
+        output=output,
+        images=n,
+        registered=names,
+        matcher=matcher,
+        sphere=sphere,
+        scene=sphere.rule,  # type: ignore[arg-type]  # choose_sphere's rules are SceneTypes
+        seconds=stages.seconds,
+        notes=notes,
+    )
 
 
 def _write_output(
-    partial: Path,
-    work: Path,
-    options: ProcessOptions,
-    stages: _Stages,
-    notes: list[str],
-    frames: frames_io.Frames,
-    matcher: str,
-    output: Path,
-) -> ProcessResult:
+    partial: Path, work: Path, options: ProcessOptions
+) -> tuple[list[str], Normalization]:
+    """Write the capture into ``partial``; the registered image names and the sphere."""
     undistorted = work / "undistorted"
     model = colmap.read_model(undistorted / "sparse")
     names = [im.name for im in colmap.registered(model)]
@@ -430,7 +432,6 @@ def _write_output(
         }
     views = views_of(model, masks)
     sphere = choose_sphere(views, options.scene)
-    scene: SceneType = sphere.rule  # type: ignore[assignment]
 
     images = partial / "images"
     images.mkdir()
@@ -448,7 +449,7 @@ def _write_output(
     for file in MODEL_FILES:
         if (undistorted / "sparse" / file).is_file():
             os.replace(undistorted / "sparse" / file, sparse / file)
-    data = transforms_json(views, names, sphere, scene, "images")
+    data = transforms_json(views, names, sphere, sphere.rule, "images")  # type: ignore[arg-type]
     atomic_write_text(partial / "transforms.json", json.dumps(data, indent=1) + "\n")
     write_preview(
         partial / "preview.png",
@@ -458,13 +459,4 @@ def _write_output(
         sphere,
         views.points,
     )
-    return ProcessResult(
-        output=output,
-        images=len(frames.names),
-        registered=names,
-        matcher=matcher,
-        sphere=sphere,
-        scene=scene,
-        seconds=stages.seconds,
-        notes=notes,
-    )
+    return names, sphere
