@@ -168,11 +168,11 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     atomic_write_bytes(path, lambda f: torch.save(state, f))
 
 
-def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise NeuralsurfError(f"no checkpoint at {where(path)} (train with 'neuralsurf fit' first)")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
         raise NeuralsurfError(f"cannot read checkpoint {where(path)}: {exc}") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:

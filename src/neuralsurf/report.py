@@ -55,27 +55,18 @@ def plot_curves(train: list[dict], val: list[dict], path: Path) -> bool:
 
     steps = np.array([r["step"] for r in train])
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    ax = axes[0]
-    for key in ("loss", "rgb_l1"):
-        ax.plot(steps, [r[key] for r in train], label=key)
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_title("loss")
-    ax.legend()
-    ax = axes[1]
-    ax.plot(steps, [r["eikonal"] for r in train], label="eikonal")
-    ax.plot(steps, [r["curvature"] for r in train], label="curvature")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_title("regularisers")
-    ax.legend()
+    for ax, keys in zip(axes[:2], (("loss", "rgb_l1"), ("eikonal", "curvature")), strict=True):
+        for key in keys:
+            ax.plot(steps, [r[key] for r in train], label=key)
+        ax.set_yscale("log")
     ax = axes[2]
     ax.plot(steps, [r["psnr"] for r in train], label="train batch", alpha=0.6)
     if val:
         ax.plot([r["step"] for r in val], [r["val_psnr"] for r in val], "o-", label="held-out view")
-    ax.set_xlabel("step")
-    ax.set_title("PSNR (dB)")
-    ax.legend()
+    for ax, title in zip(axes, ("loss", "regularisers", "PSNR (dB)"), strict=True):
+        ax.set_xlabel("step")
+        ax.set_title(title)
+        ax.legend()
     fig.tight_layout()
     atomic_write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=90))
     plt.close(fig)
@@ -112,10 +103,8 @@ def write_report(run_dir: Path) -> Path:
     mesh = mesh_stats(run_dir / "mesh.ply")
     metrics = {p.stem.removeprefix("metrics_"): _json_file(p) for p in run_dir.glob(METRICS_GLOB)}
     metrics = {name: m for name, m in sorted(metrics.items()) if m}
-    val_images = sorted((run_dir / "val").glob("*.png")) if (run_dir / "val").is_dir() else []
-    renders = (
-        sorted((run_dir / "render").glob("*_rgb.png"))[:3] if (run_dir / "render").is_dir() else []
-    )
+    val_images = sorted((run_dir / "val").glob("*.png"))  # no folder: no files
+    renders = sorted((run_dir / "render").glob("*_rgb.png"))[:3]
     last = train[-1] if train else {}
     summary = {
         "data": data,
@@ -180,9 +169,7 @@ def write_report(run_dir: Path) -> Path:
         ]
     for name, m in metrics.items():
         lines += [f"## Metrics: {name}", "", "| metric | value |", "|---|---|"]
-        for k, v in m.items():
-            if isinstance(v, int | float):
-                lines.append(f"| {k} | {v:.6g} |")
+        lines += [f"| {k} | {v:.6g} |" for k, v in m.items() if isinstance(v, int | float)]
         lines.append("")
     lines += ["## Settings", "", "```json", json.dumps(cfg, indent=2), "```", ""]
     atomic_write_text(run_dir / "report.md", "\n".join(lines))

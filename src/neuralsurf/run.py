@@ -10,6 +10,7 @@ run's :class:`TrainConfig`. Nothing here trains: the trainer is not imported.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.field.model import NeuralSurface
 from neuralsurf.mesh.extract import (
     Mesh,
+    SdfFn,
     crop_to_sphere,
     extract_mesh,
     keep_largest_component,
@@ -72,13 +74,8 @@ class Run:
         grid.update(self.sdf_fn())
         return grid
 
-    def sdf_fn(self):
-        state = self.field_state()
-
-        def sdf(x: torch.Tensor) -> torch.Tensor:
-            return self.model.sdf.sdf(x, state.level_mask)
-
-        return sdf
+    def sdf_fn(self) -> SdfFn:
+        return functools.partial(self.model.sdf.sdf, level_mask=self.field_state().level_mask)
 
     def radiance_fn(self) -> RadianceFn:
         """The colour network at points, normals and view directions (mean appearance)."""
@@ -179,7 +176,6 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
     load_weights(file, model, ck.model)
     dev = pick_device(device)
     model.to(dev).eval()
-    bg = ck.background_color
     return Run(
         path,
         ck.cfg,
@@ -187,7 +183,7 @@ def open_run(path: Path | str, device: str = "auto", checkpoint: Path | str | No
         model,
         ck.step,
         ck.to_world,
-        None if bg is None else torch.tensor(bg, device=dev),
+        None if ck.background_color is None else torch.tensor(ck.background_color, device=dev),
         dev,
         ck.schedule_step,
     )

@@ -56,15 +56,9 @@ def scene_filter(data: str) -> Callable[[np.ndarray], np.ndarray]:
     masks = scene.masks
 
     def keep(points: np.ndarray) -> np.ndarray:
-        p = scene.world_to_normalized(torch.as_tensor(points, dtype=torch.float64))
+        p = scene.world_to_normalized(torch.as_tensor(points, dtype=torch.float64)).numpy()
         return cull_points(
-            p.numpy(),
-            scene.K,
-            scene.c2w,
-            scene.width,
-            scene.height,
-            masks=masks,
-            distortion=scene.distortion,
+            p, scene.K, scene.c2w, scene.width, scene.height, masks, scene.distortion
         )
 
     return keep

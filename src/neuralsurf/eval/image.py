@@ -61,10 +61,7 @@ def ssim(
         raise ValueError(f"images must be at least {window} pixels on each side for SSIM")
     g = _gaussian_window(window, sigma)
     kernel = (g[:, None] * g[None, :]).expand(3, 1, window, window)
-
-    def blur(x: torch.Tensor) -> torch.Tensor:
-        return F.conv2d(x, kernel, groups=3)
-
+    blur = functools.partial(F.conv2d, weight=kernel, groups=3)
     x = a.permute(2, 0, 1)[None]
     y = b.permute(2, 0, 1)[None]
     mx, my = blur(x), blur(y)

@@ -70,15 +70,12 @@ class ColorNetwork(nn.Module):
         in_dim = 3 + 3 + (cfg.sh_degree + 1) ** 2 + feature_dim + cfg.appearance_dim
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
         layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
-            layers.append(nn.Linear(a, b))
-            if i < len(dims) - 2:
-                layers.append(nn.ReLU())
-        self.mlp = nn.Sequential(*layers)
-        self.appearance = (
-            nn.Embedding(n_images, cfg.appearance_dim) if cfg.appearance_dim > 0 else None
-        )
-        if self.appearance is not None:
+        for a, b in zip(dims[:-2], dims[1:-1], strict=True):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        self.mlp = nn.Sequential(*layers, nn.Linear(dims[-2], dims[-1]))
+        self.appearance = None
+        if cfg.appearance_dim > 0:
+            self.appearance = nn.Embedding(n_images, cfg.appearance_dim)
             nn.init.zeros_(self.appearance.weight)
 
     def forward(

@@ -109,13 +109,10 @@ def preview(run: Run, mesh: TexturedMesh, path: Path | str) -> Path:
         scene = run.data.load("test", run.cfg.downscale, streaming=True)
     except NeuralsurfError:
         scene = run.data.load("train", run.cfg.downscale, streaming=True)
-    cams = Cameras(
-        scene.K[:1].double().numpy(), scene.c2w[:1].double().numpy(), scene.width, scene.height
-    )
+    cams = Cameras(scene.K.double().numpy(), scene.c2w.double().numpy(), scene.width, scene.height)
     local = mesh.transformed(np.linalg.inv(run.to_world))
     background = (1.0, 1.0, 1.0) if scene.background is None else scene.background
     drawn = render_textured(local, cams, 0, background)
-    photo = scene.image(0).numpy()
-    both = np.concatenate([photo, drawn], 1)
+    both = np.concatenate([scene.image(0).numpy(), drawn], 1)
     save_png(np.round(np.clip(both, 0, 1) * 255).astype(np.uint8), Path(path))
     return Path(path)

@@ -112,9 +112,11 @@ def _block_mesh(
     return keys, pos, f[:, [0, 2, 1]].astype(np.int64)
 
 
-def _weld(keys: list[np.ndarray], pos: list[np.ndarray], faces: list[np.ndarray]) -> Mesh:
-    if not faces:
+def _weld(blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> Mesh:
+    """One mesh of the blocks' (keys, positions, faces) (:func:`_block_mesh`)."""
+    if not blocks:
         return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    keys, pos, faces = zip(*blocks, strict=True)
     offsets = np.cumsum([0] + [len(k) for k in keys[:-1]])
     all_keys = np.concatenate(keys)
     all_pos = np.concatenate(pos)
@@ -125,9 +127,7 @@ def _weld(keys: list[np.ndarray], pos: list[np.ndarray], faces: list[np.ndarray]
 
 def _clean(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> Mesh:
     """Drop faces with a repeated vertex or zero area, then vertices no face uses."""
-    repeated = (
-        (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    )
+    repeated = (faces == np.roll(faces, 1, axis=1)).any(1)
     tri = vertices[faces]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     return _compact(vertices, faces[~repeated & (area2 > 0)], colors)
@@ -190,10 +190,9 @@ def _narrow_band(
     side = np.where(probe > reach, 1, np.where(probe < -reach, -1, 0)).astype(np.int8)
     n0, n1, n2 = (s - 1 for s in side.shape)
     # A sub-cell's side: that of any of its 8 corners that is far (they cannot disagree).
-    corners = [side[a : a + n0, b : b + n1, c : c + n2] for a, b, c in np.ndindex(2, 2, 2)]
     cell_side = np.zeros((n0, n1, n2), np.int8)
-    for corner in corners:
-        cell_side = np.where(cell_side == 0, corner, cell_side)
+    for a, b, c in np.ndindex(2, 2, 2):
+        cell_side = np.where(cell_side == 0, side[a : a + n0, b : b + n1, c : c + n2], cell_side)
     cell_need = cell_side == 0
     if not cell_need.any():
         return SKIP
@@ -257,9 +256,8 @@ def extract_mesh(
     corners = [(x, y, z) for x in starts for y in starts for z in starts]
     group = group or Group()
     corners = corners[group.rank :: group.world]
-    keys, pos, faces = [], [], []
+    blocks = []  # (keys, positions, faces) of each block the surface crosses
     for corner in tqdm(corners, desc="marching cubes", unit="block", disable=not progress):
-        start = np.array(corner, dtype=np.int64)
         axes = [np.arange(s, min(s + block, cells) + 1) for s in corner]
         shape = tuple(len(a) for a in axes)
         coords = [(lo[i] + a * step[i]).astype(np.float32) for i, a in enumerate(axes)]
@@ -279,17 +277,15 @@ def extract_mesh(
             )
         if vals.min() > level or vals.max() < level:
             continue
-        k, p, f = _block_mesh(vals, start, resolution, level)
+        k, p, f = _block_mesh(vals, np.array(corner, dtype=np.int64), resolution, level)
         if len(f):
-            keys.append(k)
-            pos.append(p)
-            faces.append(f)
+            blocks.append((k, p, f))
     if group.active:
-        parts = group.gather((keys, pos, faces))
+        parts = group.gather(blocks)
         if parts is None:
             return None
-        keys, pos, faces = ([x for part in parts for x in part[i]] for i in range(3))
-    mesh = _weld(keys, pos, faces)
+        blocks = [b for part in parts for b in part]
+    mesh = _weld(blocks)
     mesh.vertices = lo + mesh.vertices * step
     return mesh
 

@@ -40,14 +40,13 @@ class PointCloud:
 def ply_bytes(mesh: Mesh) -> bytes:
     """Binary little-endian PLY: float32 xyz, uchar rgb when coloured, int32 triangle lists."""
     vtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    columns = list(mesh.vertices.T)
     if mesh.colors is not None:
         vtype += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        columns += list(mesh.colors.T)
     verts = np.empty(len(mesh.vertices), dtype=vtype)
-    for i, name in enumerate("xyz"):
-        verts[name] = mesh.vertices[:, i]
-    if mesh.colors is not None:
-        for i, name in enumerate(("red", "green", "blue")):
-            verts[name] = mesh.colors[:, i]
+    for (name, _), column in zip(vtype, columns, strict=True):
+        verts[name] = column
     faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     faces["n"] = 3
     faces["v"] = mesh.faces

@@ -24,15 +24,14 @@ from typing import Literal
 import numpy as np
 import torch
 import xatlas
-from scipy.ndimage import map_coordinates
+from scipy.ndimage import map_coordinates, minimum_filter
 from tqdm import tqdm
 
 from neuralsurf.chunks import Chunks
 from neuralsurf.data.capture import in_image
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.mesh.extract import Mesh, transform
+from neuralsurf.mesh.extract import Mesh, SdfFn, transform
 
-SdfFn = Callable[[torch.Tensor], torch.Tensor]
 RadianceFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 """radiance_fn(points (P, 3), unit normals (P, 3), view directions (P, 3)) -> rgb (P, 3) in
 [0, 1]; a view direction points from the eye to the surface, as along a camera ray."""
@@ -146,12 +145,8 @@ def rasterize(
     chunks of at most ``max_candidates`` (pixel, face) pairs, so memory stays bounded.
     """
     r0, r1 = rows
-    lo = np.ceil(xy.min(1) - margin - 0.5).astype(np.int64)
-    hi = np.floor(xy.max(1) + margin - 0.5).astype(np.int64)
-    lo[:, 0] = np.maximum(lo[:, 0], 0)
-    hi[:, 0] = np.minimum(hi[:, 0], width - 1)
-    lo[:, 1] = np.maximum(lo[:, 1], r0)
-    hi[:, 1] = np.minimum(hi[:, 1], r1 - 1)
+    lo = np.maximum(np.ceil(xy.min(1) - margin - 0.5).astype(np.int64), [0, r0])
+    hi = np.minimum(np.floor(xy.max(1) + margin - 0.5).astype(np.int64), [width - 1, r1 - 1])
     e1 = xy[:, 1] - xy[:, 0]
     e2 = xy[:, 2] - xy[:, 0]
     det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
@@ -167,13 +162,13 @@ def rasterize(
 
     counts = nx[keep] * ny[keep]
     ends = np.cumsum(counts)
-    out_pixel, out_face, out_bary, out_dist = [], [], [], []
+    # (pixel, face, bary, dist) of each chunk, after an empty one
+    parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))]
     start_idx, done = 0, 0
     while start_idx < len(keep):
         stop_idx = max(start_idx + 1, int(np.searchsorted(ends, done + max_candidates, "right")))
-        faces = keep[start_idx:stop_idx]
         n = counts[start_idx:stop_idx]
-        f = np.repeat(faces, n)
+        f = np.repeat(keep[start_idx:stop_idx], n)
         local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
         px = lo[f, 0] + local % nx[f]
         py = lo[f, 1] + local // nx[f]
@@ -187,32 +182,24 @@ def rasterize(
             gaps = np.stack([np.linalg.norm(q - c, axis=1) for c in near], 1)
             best = gaps.argmin(1)
             c = np.stack(near, 1)[np.arange(len(q)), best]
-            dist[out] = gaps[np.arange(len(q)), best]
+            dist[out] = gaps.min(1)
             b = np.clip(barycentric(c, f[out]), 0.0, 1.0)
             bary[out] = b / b.sum(1, keepdims=True)
         ok = ~out | (dist <= margin) if margin > 0 else ~out
-        out_pixel.append(py[ok] * width + px[ok])
-        out_face.append(f[ok])
-        out_bary.append(bary[ok])
-        out_dist.append(dist[ok])
+        parts.append((py[ok] * width + px[ok], f[ok], bary[ok], dist[ok]))
         done = int(ends[stop_idx - 1])
         start_idx = stop_idx
-    if not out_pixel:
-        return Coverage(
-            np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, bool)
-        )
-    pixel = np.concatenate(out_pixel)
-    dist = np.concatenate(out_dist)
-    if not unique:
-        return Coverage(pixel, np.concatenate(out_face), np.concatenate(out_bary), dist == 0)
-    order = np.lexsort((dist, pixel))
-    first = order[np.r_[True, pixel[order][1:] != pixel[order][:-1]]]
-    return Coverage(
-        pixel[first],
-        np.concatenate(out_face)[first],
-        np.concatenate(out_bary)[first],
-        dist[first] == 0,
-    )
+    pixel, face, bary, dist = map(np.concatenate, zip(*parts, strict=True))
+    if unique:
+        first = _nearest(pixel, dist)
+        pixel, face, bary, dist = pixel[first], face[first], bary[first], dist[first]
+    return Coverage(pixel, face, bary, dist == 0)
+
+
+def _nearest(pixel: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Indices of the entry with the smallest ``key`` for each distinct pixel, by pixel."""
+    order = np.lexsort((key, pixel))
+    return order[np.unique(pixel[order], return_index=True)[1]]
 
 
 def project_and_normal(
@@ -253,7 +240,6 @@ def shade(
 
     view_dirs: (P, 3) directions (zero rows: none), or None: along -normal everywhere."""
     chunks = chunks or Chunks(CHUNK, "points")
-    device = torch.device(device)
 
     def chunk(start: int, stop: int) -> np.ndarray:
         x = torch.from_numpy(points[start:stop].astype(np.float32)).to(device)
@@ -280,22 +266,29 @@ def _project(cameras: Cameras, i: int, points: np.ndarray) -> tuple[np.ndarray, 
     return uvw[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None], z
 
 
+def _fragments(
+    vertices: np.ndarray, faces: np.ndarray, cameras: Cameras, i: int, w: int, h: int
+) -> tuple[np.ndarray, Coverage, np.ndarray]:
+    """Camera i's view drawn at w x h pixels: the faces in front of it (F', 3) (faces with a
+    corner behind the camera are left out: the cameras look at the object from outside it),
+    every pixel each covers, and per covered pixel and corner ``bary / z`` (T, 3)."""
+    uv, z = _project(cameras, i, vertices)
+    uv = uv * np.array([w / cameras.width, h / cameras.height])
+    tri = faces[np.all(z[faces] > 1e-6, axis=1)]
+    cov = rasterize(uv[tri], w, (0, h), unique=False)
+    # Perspective-correct interpolation: 1/z is linear in screen space.
+    return tri, cov, cov.bary / z[tri[cov.face]]
+
+
 def depth_map(
     vertices: np.ndarray, faces: np.ndarray, cameras: Cameras, i: int, scale: float = 1.0
 ) -> np.ndarray:
     """The depth (H', W') of the nearest surface along camera i's pixels (inf: none), at
-    ``scale`` times the cameras' resolution. Faces with a corner behind the camera are left
-    out (the cameras look at the object from outside it)."""
+    ``scale`` times the cameras' resolution."""
     w, h = max(1, round(cameras.width * scale)), max(1, round(cameras.height * scale))
-    uv, z = _project(cameras, i, vertices)
-    uv = uv * np.array([w / cameras.width, h / cameras.height])
-    front = np.all(z[faces] > 1e-6, axis=1)
-    tri = faces[front]
-    cov = rasterize(uv[tri], w, (0, h), unique=False)
-    # Perspective-correct depth: 1/z is linear in screen space.
-    inv_z = (cov.bary / z[tri[cov.face]]).sum(1)
+    _, cov, inv_z = _fragments(vertices, faces, cameras, i, w, h)
     depth = np.full(w * h, np.inf)
-    np.minimum.at(depth, cov.pixel, 1.0 / inv_z)
+    np.minimum.at(depth, cov.pixel, 1.0 / inv_z.sum(1))
     return depth.reshape(h, w)
 
 
@@ -321,20 +314,14 @@ def camera_view_dirs(
         h, w = depth.shape
         uv, z = _project(cameras, i, vertices)
         pix = np.floor(uv * np.array([w / cameras.width, h / cameras.height])).astype(np.int64)
-        px, py = pix[:, 0], pix[:, 1]
         inside = in_image(pix, z, w, h)
         ray = vertices - cameras.c2w[i, :3, 3]
         ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
-        facing = np.einsum("ij,ij->i", normals, ray) < 0
-        seen = inside & facing
+        seen = inside & (np.einsum("ij,ij->i", normals, ray) < 0)  # and facing the camera
         # The nearest surface around the vertex's pixel: the vertex itself is drawn there, but
         # possibly into the neighbouring pixel.
-        near = np.full(len(vertices), np.inf)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                qx = np.clip(px + dx, 0, w - 1)
-                qy = np.clip(py + dy, 0, h - 1)
-                near = np.minimum(near, depth[qy, qx])
+        near = minimum_filter(depth, size=3, mode="nearest")
+        near = near[np.clip(pix[:, 1], 0, h - 1), np.clip(pix[:, 0], 0, w - 1)]
         seen &= z <= near * (1 + tolerance)
         total[seen] += ray[seen]
     length = np.linalg.norm(total, axis=1, keepdims=True)
@@ -424,18 +411,14 @@ def bake_texture(
         cov = rasterize(xy[near], size, (r0, r1), MARGIN)
         if len(cov.pixel) == 0:
             continue
-        face = near[cov.face]
-        tri = faces[face]
+        tri = faces[near[cov.face]]
         points = np.einsum("tk,tkj->tj", cov.bary, vertices[tri])
-        dirs = None
-        if vertex_dirs is not None:
-            dirs = np.einsum("tk,tkj->tj", cov.bary, vertex_dirs[tri])
+        dirs = None if vertex_dirs is None else np.einsum("tk,tkj->tj", cov.bary, vertex_dirs[tri])
         rgb = shade(points, sdf_fn, radiance_fn, h, dirs, project_steps, device, chunks)
         texture.reshape(-1, 3)[cov.pixel] = np.round(rgb * 255).astype(np.uint8)
         filled.reshape(-1)[cov.pixel] = True
-    texture = fill_empty(texture, filled)
     out_uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1)
-    return TexturedMesh(vertices, faces, out_uv, texture)
+    return TexturedMesh(vertices, faces, out_uv, fill_empty(texture, filled))
 
 
 def vertex_normals(
@@ -446,7 +429,7 @@ def vertex_normals(
     chunks = Chunks(CHUNK, "points")
 
     def chunk(start: int, stop: int) -> np.ndarray:
-        x = torch.from_numpy(vertices[start:stop].astype(np.float32)).to(torch.device(device))
+        x = torch.from_numpy(vertices[start:stop].astype(np.float32)).to(device)
         return project_and_normal(sdf_fn, x, h, steps=0)[1].cpu().numpy()
 
     with torch.no_grad():
@@ -472,19 +455,13 @@ def render_textured(
     """Camera i's view (H, W, 3) float32 in [0, 1] of a textured mesh: a z-buffer, perspective
     correct uv, bilinear texture lookup (no mipmaps). For previews in reports."""
     w, h = cameras.width, cameras.height
-    uv_px, z = _project(cameras, i, mesh.vertices)
-    front = np.all(z[mesh.faces] > 1e-6, axis=1)
-    tri = mesh.faces[front]
-    cov = rasterize(uv_px[tri], w, (0, h), unique=False)
-    inv_z = cov.bary / z[tri[cov.face]]
+    tri, cov, inv_z = _fragments(mesh.vertices, mesh.faces, cameras, i, w, h)
     depth = 1.0 / inv_z.sum(1)
-    order = np.lexsort((depth, cov.pixel))
-    first = order[np.r_[True, cov.pixel[order][1:] != cov.pixel[order][:-1]]]
+    first = _nearest(cov.pixel, depth)
     corners = tri[cov.face[first]]
     weights = inv_z[first] * depth[first, None]
     uv = np.einsum("tk,tkj->tj", weights, mesh.uv[corners])
-    image = np.empty((h * w, 3), np.float32)
-    image[:] = background
+    image = np.full((h * w, 3), background, np.float32)
     image[cov.pixel[first]] = _bilinear(mesh.texture, uv)
     return image.reshape(h, w, 3)
 

@@ -55,7 +55,7 @@ def render_view(
     # Numerical gradients need no graph; analytical ones need autograd even at test time.
     needs_grad = state.gradient_mode == "analytical"
 
-    def render_chunk(start: int, stop: int) -> dict[str, torch.Tensor]:
+    def render_chunk(start: int, stop: int) -> list[torch.Tensor]:
         with torch.set_grad_enabled(needs_grad):
             out = render_rays(
                 model,
@@ -68,7 +68,7 @@ def render_view(
                 laplacian=False,
                 occupancy=occupancy,
             )
-        return {k: getattr(out, k).detach().cpu() for k in ("rgb", "normal", "depth", "opacity")}
+        return [getattr(out, k).detach().cpu() for k in ("rgb", "normal", "depth", "opacity")]
 
     chunks = chunk if isinstance(chunk, Chunks) else Chunks(chunk, "rays")
     was_training = model.training  # a training model lends itself for a view (validation)
@@ -77,13 +77,10 @@ def render_view(
         parts = chunks.map(render_chunk, rays_o.shape[0])
     finally:
         model.train(was_training)
-    cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-    return ImageRender(
-        rgb=cat["rgb"].reshape(height, width, 3).clamp(0, 1),
-        normal=cat["normal"].reshape(height, width, 3),
-        depth=cat["depth"].reshape(height, width),
-        opacity=cat["opacity"].reshape(height, width),
+    rgb, normal, depth, opacity = (
+        torch.cat(p).reshape(height, width, *p[0].shape[1:]) for p in zip(*parts, strict=True)
     )
+    return ImageRender(rgb.clamp(0, 1), normal, depth, opacity)
 
 
 def normal_to_image(normal: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
@@ -96,11 +93,10 @@ def normal_to_image(normal: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
 def depth_to_image(depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
     """Normalise depth to [0, 1] over covered pixels, grey-scale (H, W, 3)."""
     valid = opacity > 0.5
+    d = torch.zeros_like(depth)
     if valid.any():
         lo, hi = depth[valid].min(), depth[valid].max()
         d = ((depth - lo) / (hi - lo).clamp_min(1e-6)).clamp(0, 1)
-    else:
-        d = torch.zeros_like(depth)
     d = torch.where(valid, 1.0 - d, torch.zeros_like(d))
     return d[..., None].expand(*d.shape, 3)
 

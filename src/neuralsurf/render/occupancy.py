@@ -51,10 +51,9 @@ class OccupancyGrid:
         near: torch.Tensor,
         far: torch.Tensor,
         hit: torch.Tensor,
-        steps: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Shrink [near, far] (R,) of each ray to its occupied span; returns near, far, hit."""
-        steps = steps or 2 * self.res
+        steps = 2 * self.res
         t = torch.linspace(0.0, 1.0, steps, device=rays_o.device)
         z = near[:, None] + (far - near)[:, None] * t[None]  # (R, steps)
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]

@@ -92,7 +92,7 @@ def _sample_depths(
     far: torch.Tensor,
     cfg: SamplingConfig,
     keys: torch.Tensor | None,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Stratified (jittered by ``keys``, None: regular) + hierarchical NeuS importance
     sampling. Returns sorted depths (R, S) and the SDF there (no gradient; None without
     importance sampling)."""
