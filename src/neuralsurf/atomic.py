@@ -47,15 +47,10 @@ def _os_error(exc: BaseException | None) -> OSError | None:
     return None
 
 
-def _read_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 # Read once, at import: reading means setting it for a moment, which would race with threads
 # that create files (TensorBoard's writer) if done at every write.
-UMASK = _read_umask()
+UMASK = os.umask(0)
+os.umask(UMASK)
 
 
 def alive(pid: int) -> bool:

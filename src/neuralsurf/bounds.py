@@ -48,8 +48,7 @@ def check_bounds(cfg: Any, prefix: str = "") -> None:
         if dataclasses.is_dataclass(value):
             check_bounds(value, name + ".")
             continue
-        items = value if isinstance(value, tuple) else (value,)
-        for v in items:
+        for v in value if isinstance(value, tuple) else (value,):
             if isinstance(v, bool) or not isinstance(v, int | float):
                 continue
             if isinstance(v, float) and not math.isfinite(v):

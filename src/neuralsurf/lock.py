@@ -12,7 +12,7 @@ from __future__ import annotations
 import fcntl
 import os
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from neuralsurf.errors import NeuralsurfError, where
@@ -53,12 +53,9 @@ def folder_lock(folder: Path, command: str, scratch: bool = False) -> Iterator[N
             ) from None
         # The holder before us may have removed the file after we opened it: then our lock is
         # on a file nobody else will see, so try again on the current one.
-        try:
-            same = os.stat(path).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
+        with suppress(FileNotFoundError):
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
         os.close(fd)
     try:
         os.ftruncate(fd, 0)
@@ -68,7 +65,5 @@ def folder_lock(folder: Path, command: str, scratch: bool = False) -> Iterator[N
         path.unlink(missing_ok=True)
         os.close(fd)
         if created or scratch:
-            try:
+            with suppress(OSError):
                 folder.rmdir()  # only if empty: nothing was written
-            except OSError:
-                pass

@@ -79,8 +79,7 @@ def _demo(args: argparse.Namespace, cfg, run_dir: Path) -> int:
     exact = synthetic_shape(args.shape).sdf
     gt = extract_mesh(exact, ((-1.0,) * 3, (1.0,) * 3), 256, progress=False)
     metrics = evaluate_geometry(mesh, gt, tau=0.01, samples=100_000)
-    result = metrics.as_dict()
-    atomic_write_text(run_dir / "metrics_geometry.json", json.dumps(result, indent=2))
+    atomic_write_text(run_dir / "metrics_geometry.json", json.dumps(metrics.as_dict(), indent=2))
     report = write_report(run_dir)
     print(f"{summary['reason']} at step {summary['step']} ({summary['elapsed_s']:.0f} s)")
     print(

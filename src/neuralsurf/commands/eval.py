@@ -72,26 +72,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def format_table(m: GeometryMetrics) -> str:
-    far = "" if m.max_dist is None else f", distances > {m.max_dist:g} left out"
+    far, pred, gt = "", f"{m.n_pred} samples", f"{m.n_gt} samples"
+    if m.max_dist is not None:
+        far = f", distances > {m.max_dist:g} left out"
+        pred += f", {m.n_pred_excluded} beyond max-dist"
+        gt += f", {m.n_gt_excluded} beyond max-dist"
     rows = [
-        (
-            "accuracy",
-            f"{m.accuracy:.6g}",
-            f"mean distance pred -> gt ({m.n_pred} samples"
-            + (f", {m.n_pred_excluded} beyond max-dist)" if m.max_dist is not None else ")"),
-        ),
-        (
-            "completeness",
-            f"{m.completeness:.6g}",
-            f"mean distance gt -> pred ({m.n_gt} samples"
-            + (f", {m.n_gt_excluded} beyond max-dist)" if m.max_dist is not None else ")"),
-        ),
+        ("accuracy", f"{m.accuracy:.6g}", f"mean distance pred -> gt ({pred})"),
+        ("completeness", f"{m.completeness:.6g}", f"mean distance gt -> pred ({gt})"),
         ("chamfer", f"{m.chamfer:.6g}", f"(accuracy + completeness) / 2{far}"),
         ("precision", f"{100 * m.precision:.2f} %", f"pred samples within tau = {m.tau:g}"),
         ("recall", f"{100 * m.recall:.2f} %", f"gt samples within tau = {m.tau:g}"),
         ("f-score", f"{100 * m.fscore:.2f} %", f"at tau = {m.tau:g}"),
     ]
     return "\n".join(f"{name:<14}{value:>12}   {note}" for name, value, note in rows)
+
+
+def _image_row(label: str, scores: dict) -> str:
+    """A line of ``eval --images``: PSNR, SSIM and (when computed) LPIPS of a view or the mean."""
+    lpips = "" if scores["lpips"] is None else f"   LPIPS {scores['lpips']:.4f}"
+    return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {scores['ssim']:.4f}{lpips}"
+
+
+def _json(record: dict) -> bytes:
+    return (json.dumps(record, indent=2) + "\n").encode()
 
 
 def run_images(args: argparse.Namespace) -> int:
@@ -120,43 +124,30 @@ def run_images(args: argparse.Namespace) -> int:
             chunks=chunks,
         )
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
-        lp = lpips_or_none(pred, gt)
         rows.append(
             {
                 "view": scene.image_names[i],
                 "psnr": psnr(pred, gt),
                 "ssim": ssim(pred, gt),
-                "lpips": lp,
+                "lpips": lpips_or_none(pred, gt),
             }
         )
-        print(
-            f"{scene.image_names[i]:<24} PSNR {rows[-1]['psnr']:6.2f} dB   SSIM "
-            f"{rows[-1]['ssim']:.4f}" + ("" if lp is None else f"   LPIPS {lp:.4f}"),
-            flush=True,
-        )
+        print(_image_row(scene.image_names[i], rows[-1]), flush=True)
+    mean = {k: float(np.mean([row[k] for row in rows])) for k in ("psnr", "ssim")}
     lpips_all = [row["lpips"] for row in rows]
-    mean = {
-        "psnr": float(np.mean([row["psnr"] for row in rows])),
-        "ssim": float(np.mean([row["ssim"] for row in rows])),
-        "lpips": None if None in lpips_all else float(np.mean(lpips_all)),
-        "n_images": n,
-    }
-    print(
-        f"{'mean of ' + str(n) + ' views':<24} PSNR {mean['psnr']:6.2f} dB   SSIM "
-        f"{mean['ssim']:.4f}"
-        + ("" if mean["lpips"] is None else f"   LPIPS {mean['lpips']:.4f}")
-        + ("" if mean["lpips"] is not None else "   (LPIPS: install the lpips package)")
-    )
+    mean["lpips"] = None if None in lpips_all else float(np.mean(lpips_all))
+    mean["n_images"] = n
+    no_lpips = "   (LPIPS: install the lpips package)" if mean["lpips"] is None else ""
+    print(_image_row(f"mean of {n} views", mean) + no_lpips)
     record = {
         "split": args.split,
         "resolution": [scene.width, scene.height],
         **mean,
         "per_view": rows,
     }
-    text = (json.dumps(record, indent=2) + "\n").encode()
-    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", text)
+    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", _json(record))
     if args.json:
-        atomic_write(args.json, text)
+        atomic_write(args.json, _json(record))
     write_report(Path(args.mesh))
     return 0
 
@@ -212,13 +203,10 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             **metrics.as_dict(),
         }
-        atomic_write(args.json, (json.dumps(record, indent=2) + "\n").encode())
+        atomic_write(args.json, _json(record))
     if run_dir is not None:
         from neuralsurf.report import write_report
 
-        atomic_write(
-            run_dir / "metrics_geometry.json",
-            (json.dumps(metrics.as_dict(), indent=2) + "\n").encode(),
-        )
+        atomic_write(run_dir / "metrics_geometry.json", _json(metrics.as_dict()))
         write_report(run_dir)
     return 0

@@ -116,12 +116,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def launch(nproc: int, argv: list[str]) -> int:
     """Run this same fit command under torchrun with ``nproc`` processes."""
-    rest, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a == "--nproc":
-            skip = True
+    rest, args = [], iter(argv)
+    for a in args:
+        if a == "--nproc":
+            next(args, None)  # its value
         elif not a.startswith("--nproc="):
             rest.append(a)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
@@ -173,8 +171,7 @@ def _fit(args: argparse.Namespace) -> int:
     if args.texture:
         check_mesh_options(run_dir / "mesh.glb", True, args.texture_size, args.target_faces)
     if args.resume:
-        ignored = [o for o in RUN_OPTIONS if _given(args.argv, o)]
-        if ignored:
+        if ignored := [o for o in RUN_OPTIONS if _given(args.argv, o)]:
             raise NeuralsurfError(
                 f"--resume continues a run with its own settings: {ignored[0]} cannot be "
                 "combined with it (only --iterations and --minutes can)"
@@ -185,7 +182,7 @@ def _fit(args: argparse.Namespace) -> int:
         return _train(args, run_dir)
 
 
-def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: bool) -> Path:
+def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: bool) -> None:
     """RUN/mesh.glb: ``mesh`` (world coordinates) decimated to ``target_faces`` (when it has
     more) and textured, and its preview RUN/mesh_texture.png beside a held-out photo."""
     t0 = time.perf_counter()
@@ -198,7 +195,6 @@ def write_textured(r: Run, mesh: Mesh, target_faces: int, size: int, progress: b
         f"wrote {out}: {len(textured.faces)} faces, {size}^2 texture, "
         f"{time.perf_counter() - t0:.1f} s"
     )
-    return out
 
 
 def _train(args: argparse.Namespace, run_dir: Path) -> int:

@@ -87,9 +87,7 @@ def run(args: argparse.Namespace) -> int:
     lines.append(
         f"cameras        distance to centre {cam_dist.min():.3g}-{cam_dist.max():.3g} sphere radii"
     )
-    for note in train.notes:
-        lines.append(f"note           {note}")
-    for w in [w for s in scenes.values() for w in describe(s)]:
-        lines.append(f"warning        {w}")
+    lines += [f"note           {note}" for note in train.notes]
+    lines += [f"warning        {w}" for s in scenes.values() for w in describe(s)]
     print("\n".join(lines))
     return 0

@@ -57,8 +57,7 @@ def scaled_size(width: int, height: int, downscale: int) -> tuple[int, int]:
 
 def run(args: argparse.Namespace) -> int:
     what = [w.strip() for w in args.what.split(",") if w.strip()]
-    bad = [w for w in what if w not in WHAT]
-    if bad or not what:
+    if not what or any(w not in WHAT for w in what):
         raise NeuralsurfError(f"--what takes a list among {', '.join(WHAT)}, got '{args.what}'")
     if args.downscale < 1:
         raise NeuralsurfError(f"--downscale must be a positive integer, got {args.downscale}")

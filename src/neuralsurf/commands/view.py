@@ -95,13 +95,12 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.5)  # checkpoints are renamed into place, but be safe with copies
             if _stamp(ckpt) != now:
                 continue
+            stamp = now
             try:
                 source.set(open_run(run_dir, args.device))
             except NeuralsurfError as exc:
                 print(f"viewer: cannot read the new checkpoint {where(ckpt)}: {exc}")
-                stamp = now
                 continue
-            stamp = now
             viewer.model_changed()
             viewer.request_mesh()
             viewer.set_status(source.status())

@@ -106,9 +106,7 @@ def _convert(value: Any, tp: Any, name: str) -> Any:
         if value is None and type(None) in args:
             return None
         errors = []
-        for a in args:
-            if a is type(None):
-                continue
+        for a in [a for a in args if a is not type(None)]:
             try:
                 return _convert(value, a, name)
             except NeuralsurfError as exc:
@@ -123,34 +121,30 @@ def _convert(value: Any, tp: Any, name: str) -> Any:
         if not isinstance(value, dict):
             raise NeuralsurfError(f"setting '{name}' must be an object, got {value!r}")
         return from_dict(tp, value, name + ".")
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise NeuralsurfError(f"setting '{name}' must be true or false, got {value!r}")
-    if tp is float:
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            return float(value)
-        raise NeuralsurfError(f"setting '{name}' must be a number, got {value!r}")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise NeuralsurfError(f"setting '{name}' must be an integer, got {value!r}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise NeuralsurfError(f"setting '{name}' must be a string, got {value!r}")
+    if tp in _SCALARS:
+        what, accepted = _SCALARS[tp]
+        # JSON's true and false are ints to Python: only a bool setting takes them.
+        if isinstance(value, accepted) and (tp is bool or not isinstance(value, bool)):
+            return float(value) if tp is float else value
+        raise NeuralsurfError(f"setting '{name}' must be {what}, got {value!r}")
     return value
+
+
+# What a scalar setting is called in an error, and the JSON values it takes.
+_SCALARS = {
+    bool: ("true or false", bool),
+    float: ("a number", int | float),
+    int: ("an integer", int),
+    str: ("a string", str),
+}
 
 
 def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
     """Build a (nested) dataclass from a dict, checking names and types."""
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
+    if unknown := set(data) - {f.name for f in dataclasses.fields(cls)}:
         raise NeuralsurfError(f"unknown setting '{prefix}{sorted(unknown)[0]}'")
-    kwargs = {k: _convert(v, hints[k], prefix + k) for k, v in data.items()}
-    return cls(**kwargs)
+    return cls(**{k: _convert(v, hints[k], prefix + k) for k, v in data.items()})
 
 
 def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
@@ -205,8 +199,7 @@ def check(cfg: TrainConfig) -> TrainConfig:
             "setting 'error_fade' must be two epochs (start, end) with start <= end, got "
             f"{list(cfg.error_fade)}"
         )
-    bad_skip = [k for k in cfg.model.sdf.skips if not 0 < k < cfg.model.sdf.layers]
-    if bad_skip:
+    if bad_skip := [k for k in cfg.model.sdf.skips if not 0 < k < cfg.model.sdf.layers]:
         raise NeuralsurfError(
             f"setting 'model.sdf.skips' names hidden layer {bad_skip[0]}, but the layers that "
             f"can receive the input again are 1..{cfg.model.sdf.layers - 1}"

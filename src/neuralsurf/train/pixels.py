@@ -116,8 +116,7 @@ class ErrorMap:
         share = (1.0 - self.uniform_share) * self.weight()
         n_err = 0 if not self.started else int(round(n * share))
         self.drawn += n
-        n_uni = n - n_err
-        idx, cols, rows = uniform_pixels(n_uni, self.n, self.width, self.height, generator)
+        idx, cols, rows = uniform_pixels(n - n_err, self.n, self.width, self.height, generator)
         if n_err == 0:
             return idx, cols, rows
         cell = torch.multinomial(self.errors + 1e-8, n_err, replacement=True, generator=generator)

@@ -320,9 +320,8 @@ class Trainer:
                 f"{cfg.rays_per_step // self.group.world} per process"
             )
         by_time = cfg.budget_minutes is not None
+        minutes = cfg.budget_minutes if by_time else minutes  # a budget run ends at its budget
         budget = None if minutes is None else minutes * 60.0
-        if by_time:
-            budget = cfg.budget_minutes * 60.0
         steps = StepLog(self.folder, cfg, self.schedule_step(), progress and main)
         watch = SurfaceWatch(still_after=max(500, cfg.schedule.iterations // 5))
         reason = "completed"

@@ -9,7 +9,7 @@ a coarse grid of cell centres every ``every`` steps; each warning is given once.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -28,7 +28,7 @@ class SurfaceWatch:
     still_after: int = 500
     """Steps after which a surface still on the initial sphere is reported."""
     initial: torch.Tensor | None = None
-    warned: set[str] | None = None
+    warned: set[str] = field(default_factory=set)
 
     def _signs(self, sdf_fn: Callable[[torch.Tensor], torch.Tensor], device) -> torch.Tensor:
         axis = (torch.arange(self.res, device=device) + 0.5) * (2.0 / self.res) - 1.0
@@ -41,8 +41,6 @@ class SurfaceWatch:
         self, step: int, sdf_fn: Callable[[torch.Tensor], torch.Tensor], device
     ) -> str | None:
         """A warning (once per kind) at ``step``, or None."""
-        if self.warned is None:
-            self.warned = set()
         if self.initial is None:
             self.initial = self._signs(sdf_fn, device)
             return None

@@ -19,7 +19,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -120,7 +120,6 @@ class ClientView:
 class ViewerStats:
     renders: int = 0  # completed images
     strips: int = 0
-    first_image_s: list[float] = field(default_factory=list)  # per browser, after connecting
 
 
 class Viewer:
@@ -167,7 +166,6 @@ class Viewer:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._clients: dict[int, ClientView] = {}
-        self.mesh_info = ""
 
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: we print our own
             self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
@@ -202,8 +200,7 @@ class Viewer:
         )
         if scene is None:
             return
-        fy = float(scene.K[0, 1, 1])
-        fov = 2 * math.atan(scene.height / 2 / fy)
+        fov = 2 * math.atan(scene.height / 2 / float(scene.K[0, 1, 1]))
         centres = np.stack([p for _, p in c2w])
         size = 0.08 * float(np.median(np.linalg.norm(centres - self.sim.translation, axis=1)))
         for i, (rot, pos) in enumerate(c2w):
@@ -356,10 +353,9 @@ class Viewer:
                 cv.last_key, cv.moved_at = key, now
             if key != cv.key:
                 return self._render(cv, key, 0)
-            n = len(self.sizes())
             if cv.model_version != self.model_version:
                 return self._render(cv, key, max(cv.level, 0), partial=False)
-            if cv.level < n - 1 and now - cv.moved_at >= STILL_S:
+            if cv.level < len(self.sizes()) - 1 and now - cv.moved_at >= STILL_S:
                 return self._render(cv, key, cv.level + 1)
         return False
 
@@ -420,7 +416,6 @@ class Viewer:
         self.stats.renders += 1
         if cv.first_image_s is None:
             cv.first_image_s = time.perf_counter() - cv.connected_at
-            self.stats.first_image_s.append(cv.first_image_s)
             print(
                 f"viewer: first image sent to a browser {cv.first_image_s:.2f} s after it "
                 "connected",
@@ -462,8 +457,7 @@ class Viewer:
             color=(170, 190, 210),
             visible=self.show_mesh.value,
         )
-        self.mesh_info = f"step {step[0]}: {len(mesh.faces)} faces at {res}^3 in {dt:.1f} s"
-        self.mesh_text.content = self.mesh_info
+        self.mesh_text.content = f"step {step[0]}: {len(mesh.faces)} faces at {res}^3 in {dt:.1f} s"
 
     def close(self) -> None:
         self._stop.set()

@@ -96,9 +96,8 @@ def z_depth(
     u = (torch.arange(w) + 0.5 - K[0, 2]) / K[0, 0]
     v = (torch.arange(h) + 0.5 - K[1, 2]) / K[1, 1]
     cos = 1.0 / torch.sqrt(1.0 + u[None] ** 2 + v[:, None] ** 2)
-    covered = opacity > 0.5
     z = depth / opacity.clamp_min(1e-6) * cos * scale
-    return torch.where(covered, z, torch.full_like(z, FAR)).clamp(0, FAR).numpy()
+    return torch.where(opacity > 0.5, z, torch.full_like(z, FAR)).clamp(0, FAR).numpy()
 
 
 def sphere_circles(sim: Similarity, n: int = 96) -> np.ndarray:

@@ -57,7 +57,6 @@ class TrainingViewer:
         self._last_gui = 0.0
         self._last_refresh = 0.0
         self._last: dict = {}
-        self.saved_at: list[int] = []
         self.paused_jobs = 0
         self.viewer = Viewer(
             self._view,
@@ -140,7 +139,6 @@ class TrainingViewer:
     def _save_now(self) -> None:
         self._save.clear()
         self.trainer.save()
-        self.saved_at.append(self.trainer.step)
         self.save_text.content = f"saved checkpoint at step {self.trainer.step}"
         print(f"viewer: saved checkpoint at step {self.trainer.step}", flush=True)
 
@@ -163,11 +161,9 @@ class TrainingViewer:
         if m:
             parts.append(f"{m['it_per_s']:.1f} it/s")
             parts.append(f"loss {m['loss']:.4f} · PSNR {m['psnr']:.2f} dB")
-            levels = len(t.resolutions)
-            if levels:
+            if levels := len(t.resolutions):
                 parts.append(f"levels {m['active_levels']} / {levels}")
-        g = self.gate
-        parts.append(f"viewer {g.used_s:.1f} s ({g.jobs} jobs)")
+        parts.append(f"viewer {self.gate.used_s:.1f} s ({self.gate.jobs} jobs)")
         self.text.content = " · ".join(parts)
         if len(self._steps) >= 2:
             x = np.asarray(self._steps)
