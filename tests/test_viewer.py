@@ -359,16 +359,21 @@ def scene_area(img: np.ndarray) -> np.ndarray:
     return img[:, : int(img.shape[1] * 0.6)]
 
 
-def check_render_and_frustums(page, tmp: Path) -> None:
-    """The render covers part of the view (it is there with "Show render" and gone without),
-    and, seen from further out, the ring of 8 cameras is drawn."""
-    with_render = settled(page, tmp / "with_render.png")
+def check_render_and_frustums(page, tmp: Path, timeout: float = 60) -> None:
+    """The render covers part of the view (gone without "Show render", back with it), and,
+    seen from further out, the ring of 8 cameras is drawn."""
     page.get_by_label("Show render").click()
-    without = settled(page, tmp / "without_render.png")
-    a, b = scene_area(with_render), scene_area(without)
-    changed = np.abs(a - b).max(-1) > 40
+    without = scene_area(settled(page, tmp / "without_render.png"))
+    page.get_by_label("Show render").click()
+    # The image is painted strip by strip and sent as it goes: a still page is not yet a
+    # finished render when a strip takes longer than a screenshot's second (a loaded machine).
+    deadline, covered = time.monotonic() + timeout, 0.0
+    while covered <= 0.01 and time.monotonic() < deadline:
+        with_render = scene_area(settled(page, tmp / "with_render.png"))
+        covered = float((np.abs(with_render - without).max(-1) > 40).mean())
     # The tiny model's blob covers well over 1 % of the view (about 10 % at this camera).
-    assert changed.mean() > 0.01, f"the render covers only {changed.mean():.2%} of the view"
+    assert covered > 0.01, f"the render covers only {covered:.2%} of the view"
+    page.get_by_label("Show render").click()  # the frustums alone, as before
     box = page.locator("canvas").first.bounding_box()
     page.mouse.move(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.5)
     for _ in range(6):

@@ -101,8 +101,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--viewer",
         action="store_true",
         help="watch training in a web viewer (viser; prints its URL): curves, the render "
-        "updating, pause/resume, save a checkpoint, extract the mesh; it takes at most about "
-        "5%% of the training time",
+        "updating, pause/resume, save a checkpoint, extract the mesh; its work takes at most "
+        "about 4%% of the training time (a browser on the same machine costs more)",
     )
     p.add_argument(
         "--paused",
