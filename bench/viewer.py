@@ -91,9 +91,17 @@ class Proc:
         return rc
 
 
+def proc_stat(path: Path) -> tuple[str, float, int]:
+    """A /proc ``stat`` file's (name, CPU seconds (user + system), minor page faults)."""
+    text = path.read_text()
+    f = text.rsplit(")", 1)[1].split()  # the name may hold spaces and parentheses
+    cpu = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    return text[text.index("(") + 1 : text.rindex(")")], cpu, int(f[7])
+
+
 def chromium_cpu_s() -> float:
     """CPU seconds (user + system) of the running chromium processes."""
-    total = 0
+    total = 0.0
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
             continue
@@ -101,11 +109,10 @@ def chromium_cpu_s() -> float:
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
             if b"chromium" not in cmd.split(b"\0")[0]:
                 continue
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])
+            total += proc_stat(Path(f"/proc/{pid}/stat"))[1]
         except OSError:
             continue
-    return total / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def own_cpu_s() -> float:
@@ -350,12 +357,9 @@ def thread_cpu(pid: int) -> dict[int, tuple[str, float, int]]:
     out = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
-            text = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+            out[int(tid)] = proc_stat(Path(f"/proc/{pid}/task/{tid}/stat"))
         except OSError:
             continue
-        name = text[text.index("(") + 1 : text.rindex(")")]
-        f = text.rsplit(")", 1)[1].split()
-        out[int(tid)] = (name, (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK"), int(f[7]))
     return out
 
 

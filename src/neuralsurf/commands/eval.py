@@ -145,9 +145,10 @@ def run_images(args: argparse.Namespace) -> int:
         **mean,
         "per_view": rows,
     }
-    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", _json(record))
+    text = _json(record)
+    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", text)
     if args.json:
-        atomic_write(args.json, _json(record))
+        atomic_write(args.json, text)
     write_report(Path(args.mesh))
     return 0
 
