@@ -21,7 +21,10 @@ training machine sees it: a websocket client in this bench process speaks viser'
 receives every message the server sends (images, curves, status) and, for ``remote-moving``,
 sends a camera orbiting the object 30 times a second, but draws nothing. What the viewer
 costs the training process (its renders, viser's encoding and sending) is all counted; the
-drawing, which a remote browser does on its own machine, is not.
+drawing, which a remote browser does on its own machine, is not. The client's own work (the
+websocket, reading what it receives) is on the training machine's cores here, so it is kept
+small: its camera messages are encoded before it connects and its threads run at
+``--client-nice`` (19 by default; 0 as before 2026-12-20). Its CPU time is reported.
 
 Then ``neuralsurf view RUN``: seconds from opening the page to the render on screen (the
 centre of the view is no longer the empty background), and the server's own count from
@@ -48,6 +51,7 @@ import numpy as np
 from PIL import Image
 
 CHROMIUM = "/usr/bin/chromium"
+ORBIT_STEPS = 314  # camera messages per turn of the remote client
 ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
 
@@ -158,61 +162,66 @@ class RemoteClient(threading.Thread):
     of a camera that sees the object; the client sends it once, and with ``moving`` keeps
     turning it about ``up`` through the centre."""
 
-    def __init__(self, url: str, orbit, moving: bool):
+    def __init__(self, url: str, orbit, moving: bool, nice: int = 19):
         super().__init__(daemon=True)
         import viser
         from websockets.sync.client import connect
 
+        self.orbit, self.moving, self.nice = orbit, moving, nice
+        # One turn in ORBIT_STEPS messages (0.02 rad each), encoded once.
+        self.messages = [self._message(2 * math.pi * k / ORBIT_STEPS) for k in range(ORBIT_STEPS)]
         self.ws = connect(
             url.replace("http://", "ws://"),
             subprotocols=[f"viser-v{viser.__version__}"],
             max_size=None,
         )
-        self.orbit, self.moving = orbit, moving
         self.received = 0
         self.stop = threading.Event()
         threading.Thread(target=self._receive, daemon=True).start()
 
+    def _lower_priority(self) -> None:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+
     def _receive(self) -> None:
+        self._lower_priority()
         try:
             for message in self.ws:
                 self.received += len(message)
         except Exception:  # noqa: BLE001 - the server went away at the end of training
             pass
 
-    def _send(self, angle: float) -> None:
+    def _message(self, angle: float) -> bytes:
         import msgspec
         import viser.transforms as tf
 
         centre, rotation, position, up = self.orbit
         turn = tf.SO3.exp(up * angle).as_matrix()
         r, p = turn @ rotation, centre + turn @ (position - centre)
-        self.ws.send(
-            msgspec.msgpack.encode(
-                {
-                    "type": "ViewerCameraMessage",
-                    "wxyz": tuple(tf.SO3.from_matrix(r).wxyz.tolist()),
-                    "position": tuple(p.tolist()),
-                    "fov": math.radians(60),
-                    "near": 0.01,
-                    "far": 1000.0,
-                    "image_height": 700,
-                    "image_width": 1024,
-                    "look_at": tuple(centre.tolist()),
-                    "up_direction": tuple(up.tolist()),
-                }
-            )
+        return msgspec.msgpack.encode(
+            {
+                "type": "ViewerCameraMessage",
+                "wxyz": tuple(tf.SO3.from_matrix(r).wxyz.tolist()),
+                "position": tuple(p.tolist()),
+                "fov": math.radians(60),
+                "near": 0.01,
+                "far": 1000.0,
+                "image_height": 700,
+                "image_width": 1024,
+                "look_at": tuple(centre.tolist()),
+                "up_direction": tuple(up.tolist()),
+            }
         )
 
     def run(self) -> None:
         from websockets.exceptions import ConnectionClosed
 
+        self._lower_priority()
         self.sent = 0
         try:
-            self._send(0.0)
+            self.ws.send(self.messages[0])
             while self.moving and not self.stop.is_set():
                 self.sent += 1
-                self._send(self.sent * 0.02)
+                self.ws.send(self.messages[self.sent % ORBIT_STEPS])
                 self.stop.wait(1 / 30)
         except ConnectionClosed:  # training ended, the server with it
             pass
@@ -290,7 +299,9 @@ def fit(args, condition: str, out: Path) -> dict:
         proc = Proc([*cmd, "--viewer", "--port", "0"])
         url = proc.wait_for(r"viewer: (http://\S+)").group(1)
         orbit = orbit_of(args.data, args.downscale)
-        client = RemoteClient(url, orbit, moving=condition.endswith("moving"))
+        client = RemoteClient(
+            url, orbit, moving=condition.endswith("moving"), nice=args.client_nice
+        )
         client.start()
         first = proc.wait_for(r"first image sent to a browser ([\d.]+) s")
         result["first_image_s_while_training"] = float(first.group(1))
@@ -394,7 +405,9 @@ def alternate(args) -> dict:
         for condition in order * args.cycles:
             client = None
             if condition != "none":
-                client = RemoteClient(url, orbit, moving=condition.endswith("moving"))
+                client = RemoteClient(
+                    url, orbit, moving=condition.endswith("moving"), nice=args.client_nice
+                )
                 client.start()
             start, cpu0, threads0 = last_step(out), own_cpu_s(), thread_cpu(proc.p.pid)
             time.sleep(args.phase_s)
@@ -524,6 +537,13 @@ def main() -> None:
     )
     p.add_argument("--cycles", type=int, default=4, help="times --alternate's order is run")
     p.add_argument("--phase-s", type=float, default=30.0, help="seconds per --alternate phase")
+    p.add_argument(
+        "--client-nice",
+        type=int,
+        default=19,
+        help="nice value of the remote client's threads (19: it takes little of the cores "
+        "training uses, as a browser on another machine takes none; 0: as before)",
+    )
     p.add_argument("--view", help="a finished run for the time to first image")
     p.add_argument("--screenshot", help="write a screenshot of the view there")
     p.add_argument("--json")
