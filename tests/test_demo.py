@@ -37,3 +37,12 @@ def test_demo_fits_meshes_and_scores(tmp_path, capsys):
     assert 0.0 <= metrics["fscore"] <= 1.0
     for name in ("mesh.ply", "checkpoint.pt", "report.md", "config.json"):
         assert (out / name).is_file(), name
+    # Every JSON file of the run is one document ending in a newline, whichever stage wrote it.
+    written = sorted(out.glob("*.json"))
+    assert {"config.json", "data.json", "metrics_geometry.json", "report.json"} <= {
+        p.name for p in written
+    }
+    for path in written:
+        text = path.read_text()
+        assert text.endswith("}\n"), path.name
+        json.loads(text)

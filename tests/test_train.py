@@ -21,7 +21,6 @@ from neuralsurf.settings.config import (
     TrainConfig,
     apply_overrides,
     from_dict,
-    save_json,
     to_dict,
 )
 from neuralsurf.settings.presets import PRESETS, preset
@@ -37,7 +36,9 @@ def test_every_preset_builds_and_round_trips(name):
     cfg = preset(name)
     assert isinstance(cfg, TrainConfig) and cfg.preset == name
     assert from_dict(TrainConfig, to_dict(cfg)) == cfg
-    assert from_dict(TrainConfig, json.loads(save_json(cfg))) == cfg  # tuples survive JSON
+    assert (
+        from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
+    )  # tuples survive JSON
 
 
 def test_presets_are_fresh_objects():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import glob
+import json
 import os
 import tempfile
 from collections.abc import Callable, Iterator
@@ -119,6 +120,11 @@ def atomic_write(path: Path | str, data: bytes) -> None:
 def atomic_write_text(path: Path | str, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     atomic_write(path, text.encode())
+
+
+def atomic_write_json(path: Path | str, value, indent: int = 2) -> None:
+    """Write ``value`` as indented JSON, ending in a newline, to ``path`` atomically."""
+    atomic_write_text(path, json.dumps(value, indent=indent) + "\n")
 
 
 def check_writable(folder: Path | str) -> None:

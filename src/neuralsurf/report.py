@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralsurf.atomic import atomic_write_bytes, atomic_write_text
+from neuralsurf.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from neuralsurf.mesh.bake import PREVIEW as TEXTURE_PREVIEW
 
 METRICS_GLOB = "metrics_*.json"
@@ -117,7 +117,7 @@ def write_report(run_dir: Path) -> Path:
         "metrics": metrics,
         "config": cfg,
     }
-    atomic_write_text(run_dir / "report.json", json.dumps(summary, indent=2))
+    atomic_write_json(run_dir / "report.json", summary)
     lines = [f"# neuralsurf run `{run_dir.name}`", ""]
     lines += [f"- data: `{data.get('path', '?')}`", f"- preset: `{cfg.get('preset', '?')}`"]
     if last:

@@ -7,10 +7,9 @@ scored against the exact ground truth.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from neuralsurf.atomic import atomic_write_text, check_writable
+from neuralsurf.atomic import atomic_write_json, check_writable
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.data.synthetic import shape as synthetic_shape
 from neuralsurf.eval.metrics import evaluate_geometry
@@ -79,7 +78,7 @@ def _demo(args: argparse.Namespace, cfg, run_dir: Path) -> int:
     exact = synthetic_shape(args.shape).sdf
     gt = extract_mesh(exact, ((-1.0,) * 3, (1.0,) * 3), 256, progress=False)
     metrics = evaluate_geometry(mesh, gt, tau=0.01, samples=100_000)
-    atomic_write_text(run_dir / "metrics_geometry.json", json.dumps(metrics.as_dict(), indent=2))
+    atomic_write_json(run_dir / "metrics_geometry.json", metrics.as_dict())
     report = write_report(run_dir)
     print(f"{summary['reason']} at step {summary['step']} ({summary['elapsed_s']:.0f} s)")
     print(

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from neuralsurf.atomic import atomic_write, check_writable
+from neuralsurf.atomic import atomic_write_json, check_writable
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.eval.cull import scene_filter
@@ -94,10 +93,6 @@ def _image_row(label: str, scores: dict) -> str:
     return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {scores['ssim']:.4f}{lpips}"
 
 
-def _json(record: dict) -> bytes:
-    return (json.dumps(record, indent=2) + "\n").encode()
-
-
 def run_images(args: argparse.Namespace) -> int:
     """``eval RUN --images``: render held-out views and compare them with the photos."""
     from neuralsurf.report import write_report
@@ -145,10 +140,9 @@ def run_images(args: argparse.Namespace) -> int:
         **mean,
         "per_view": rows,
     }
-    text = _json(record)
-    atomic_write(Path(args.mesh) / f"metrics_images_{args.split}.json", text)
-    if args.json:
-        atomic_write(args.json, text)
+    for path in (Path(args.mesh) / f"metrics_images_{args.split}.json", args.json):
+        if path:
+            atomic_write_json(path, record)
     write_report(Path(args.mesh))
     return 0
 
@@ -204,10 +198,10 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             **metrics.as_dict(),
         }
-        atomic_write(args.json, _json(record))
+        atomic_write_json(args.json, record)
     if run_dir is not None:
         from neuralsurf.report import write_report
 
-        atomic_write(run_dir / "metrics_geometry.json", _json(metrics.as_dict()))
+        atomic_write_json(run_dir / "metrics_geometry.json", metrics.as_dict())
         write_report(run_dir)
     return 0

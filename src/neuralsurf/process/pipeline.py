@@ -16,7 +16,6 @@ at the end, so a failed or interrupted run leaves no half-written ``DATA``.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import secrets
@@ -33,7 +32,7 @@ import pycolmap
 from PIL import Image
 from tqdm import tqdm
 
-from neuralsurf.atomic import alive, atomic_write_text
+from neuralsurf.atomic import alive, atomic_write_json, atomic_write_text
 from neuralsurf.data import colmap
 from neuralsurf.data.cameras import opengl_to_opencv
 from neuralsurf.data.capture import Normalization
@@ -450,7 +449,7 @@ def _write_output(
         if (undistorted / "sparse" / file).is_file():
             os.replace(undistorted / "sparse" / file, sparse / file)
     data = transforms_json(views, names, sphere, sphere.rule, "images")  # type: ignore[arg-type]
-    atomic_write_text(partial / "transforms.json", json.dumps(data, indent=1) + "\n")
+    atomic_write_json(partial / "transforms.json", data, indent=1)
     write_preview(
         partial / "preview.png",
         [images / name for name in names],

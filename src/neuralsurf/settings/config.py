@@ -255,7 +255,3 @@ def describe_settings(cfg: Any, prefix: str = "") -> list[str]:
         rng = f" ({bounds.describe()})" if bounds is not None else ""
         lines.append(f"{prefix}{f.name} = {json.dumps(value)}{rng}: {docs.get(f.name, '')}")
     return lines
-
-
-def save_json(cfg: TrainConfig) -> str:
-    return json.dumps(to_dict(cfg), indent=2)

@@ -18,13 +18,13 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from neuralsurf.atomic import atomic_write_text, problem
+from neuralsurf.atomic import atomic_write_json, atomic_write_text, problem
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.render.files import save_png
 from neuralsurf.render.image import to_uint8
 from neuralsurf.report import LOG, log_rows
-from neuralsurf.settings.config import TrainConfig, save_json, to_dict
+from neuralsurf.settings.config import TrainConfig, to_dict
 
 
 def log_row(metrics: dict) -> dict[str, float]:
@@ -48,9 +48,9 @@ class RunFolder:
             return
         self.path.mkdir(parents=True, exist_ok=True)
         self._clean_leftovers(step)
-        atomic_write_text(self.path / "config.json", save_json(cfg))
+        atomic_write_json(self.path / "config.json", to_dict(cfg))
         described = {**to_dict(data), "fingerprint": fingerprint}
-        atomic_write_text(self.path / "data.json", json.dumps(described, indent=2))
+        atomic_write_json(self.path / "data.json", described)
         from torch.utils.tensorboard import SummaryWriter
 
         self._tb = SummaryWriter(str(self.path / "tb"), purge_step=step or None)
