@@ -52,6 +52,8 @@ from PIL import Image
 
 CHROMIUM = "/usr/bin/chromium"
 ORBIT_STEPS = 314  # camera messages per turn of the remote client
+# the viewer's share in the training status text (viewer/training.py)
+GATE_TEXT = re.compile(rb"viewer ([\d.]+) s \(\d+ jobs\)")
 ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
 
@@ -155,6 +157,15 @@ class Renice(threading.Thread):
             self.stop.wait(0.5)
 
 
+def unpack(message: bytes) -> bytes:
+    """The msgpack part of a message viser sends: [8 bytes: its size, 8 bytes: its
+    compressed size, the zstd-compressed msgpack, the binary buffers]."""
+    import zstandard
+
+    size, packed = (int.from_bytes(message[k : k + 8], "little") for k in (0, 8))
+    return zstandard.ZstdDecompressor().decompress(message[16 : 16 + packed], max_output_size=size)
+
+
 class RemoteClient(threading.Thread):
     """A viser client without a page: receives everything, sends camera poses.
 
@@ -176,8 +187,18 @@ class RemoteClient(threading.Thread):
             max_size=None,
         )
         self.received = 0
+        # (time, seconds the viewer's jobs have taken) from each training status text seen
+        self.gate_seen: list[tuple[float, float]] = []
         self.stop = threading.Event()
         threading.Thread(target=self._receive, daemon=True).start()
+
+    def gate_share(self) -> float | None:
+        """The share of wall-clock time the viewer's jobs took between the first and the
+        last training status this client received (sent every 2 s)."""
+        if len(self.gate_seen) < 2 or self.gate_seen[-1][0] - self.gate_seen[0][0] < 1:
+            return None
+        (t0, used0), (t1, used1) = self.gate_seen[0], self.gate_seen[-1]
+        return (used1 - used0) / (t1 - t0)
 
     def _lower_priority(self) -> None:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
@@ -187,6 +208,8 @@ class RemoteClient(threading.Thread):
         try:
             for message in self.ws:
                 self.received += len(message)
+                if isinstance(message, bytes) and (seen := GATE_TEXT.findall(unpack(message))):
+                    self.gate_seen.append((time.perf_counter(), float(seen[-1])))
         except Exception:  # noqa: BLE001 - the server went away at the end of training
             pass
 
@@ -374,14 +397,16 @@ def thread_cpu(pid: int) -> dict[int, tuple[str, float, int]]:
     return out
 
 
-def cpu_by_thread(before: dict, after: dict, pid: int) -> dict[str, float]:
-    """CPU seconds between two :func:`thread_cpu` readings, summed by thread name (the
-    process's first thread as ``main``), and the minor page faults of all of them."""
+def cpu_by_thread(before: dict, after: dict, pid: int, busy_s: float) -> dict[str, float]:
+    """CPU seconds between two :func:`thread_cpu` readings: the process's first thread
+    (``main``), training's intra-op threads (``workers``: Python names no thread, so they are
+    told apart by their CPU time, more than ``busy_s``), every other thread (``other``:
+    viser's, the viewer's); and the minor page faults of all of them."""
     cpu: dict[str, float] = {}
     faults = 0
     for tid, (name, t, flt) in after.items():
         _, t0, flt0 = before.get(tid, (name, 0.0, 0))
-        key = "main" if tid == pid else name
+        key = "main" if tid == pid else "workers" if t - t0 > busy_s else "other"
         cpu[key] = round(cpu.get(key, 0.0) + t - t0, 2)
         faults += flt - flt0
     return {k: v for k, v in cpu.items() if v > 0} | {"minor_faults": faults}
@@ -413,9 +438,11 @@ def alternate(args) -> dict:
             time.sleep(args.phase_s)
             phase = {"condition": condition, "steps": (start, last_step(out))}
             phase["client_cpu_s"] = own_cpu_s() - cpu0
-            phase["cpu_s"] = cpu_by_thread(threads0, thread_cpu(proc.p.pid), proc.p.pid)
+            threads1 = thread_cpu(proc.p.pid)
+            phase["cpu_s"] = cpu_by_thread(threads0, threads1, proc.p.pid, args.phase_s / 2)
             if client is not None:
                 phase["camera_moves"] = client.sent
+                phase["gate_share"] = client.gate_share()
                 client.close()
             phases.append(phase)
         assert proc.p.poll() is None, "training ended before the phases: raise --steps"
@@ -442,18 +469,34 @@ def alternate(args) -> dict:
         ratios = [ph["ratio"] for ph in phases if ph["condition"] == c and "ratio" in ph]
         if ratios:
             summary[c] = {"ratios": ratios, "median": float(np.median(ratios))}
+        # What the wall-clock ratios (this machine's speed drifts) cannot resolve, counted:
+        # the viewer's jobs' share of the time, and the CPU of the process's other threads.
+        of_c = [ph for ph in phases if ph["condition"] == c]
+        summary.setdefault(c, {})["other_cpu_s"] = float(
+            np.median([ph["cpu_s"].get("other", 0.0) for ph in of_c])
+        )
+        shares = [ph["gate_share"] for ph in of_c if ph.get("gate_share") is not None]
+        if shares:
+            summary[c]["gate_share"] = float(np.median(shares))
     for ph in phases:
         more = f" ({ph['ratio']:.1%})" if "ratio" in ph else ""
+        if ph.get("gate_share") is not None:
+            more += f", viewer jobs {ph['gate_share']:.1%} of the time"
         print(
             f"{ph['condition']:>13}: steps {ph['steps'][0]}-{ph['steps'][1]}, "
             f"{ph['it_per_s']:.2f} it/s{more}, client CPU {ph['client_cpu_s']:.2f} s, "
             f"training process {ph['cpu_s']}"
         )
     for c, v in summary.items():
-        print(
-            f"{c}: median {v['median']:.1%} of the neighbouring phases without a client "
-            f"({', '.join(f'{r:.1%}' for r in v['ratios'])})"
-        )
+        line = f"{c}: other threads {v['other_cpu_s']:.2f} CPU s per phase (median)"
+        if "gate_share" in v:
+            line += f", viewer jobs {v['gate_share']:.1%} of the time"
+        if "median" in v:
+            line += (
+                f"; median {v['median']:.1%} of the neighbouring phases without a client "
+                f"({', '.join(f'{r:.1%}' for r in v['ratios'])})"
+            )
+        print(line)
     return {"phases": phases, "summary": summary, "viewer": counts}
 
 

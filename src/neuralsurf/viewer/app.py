@@ -292,7 +292,13 @@ class Viewer:
             self._place(client, self.home)
         with self._lock:
             self._clients[client.client_id] = ClientView(client, time.perf_counter())
-        client.camera.on_update(lambda _: self._wake.set())
+        client.camera.on_update(self._camera_moved)
+        self._wake.set()
+
+    async def _camera_moved(self, _camera) -> None:
+        # A coroutine: viser awaits it on its event loop, where a plain function would be
+        # handed to a pool thread for each of the browser's camera messages (30-60 a second
+        # while it moves).
         self._wake.set()
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
