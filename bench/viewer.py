@@ -105,18 +105,29 @@ def proc_stat(path: Path) -> tuple[str, float, int]:
     return text[text.index("(") + 1 : text.rindex(")")], cpu, int(f[7])
 
 
+def chromium_pids() -> list[int]:
+    """The running chromium processes: those whose program (the command line's first word)
+    is chromium, not every process that names it in an argument."""
+    pids = []
+    for pid in os.listdir("/proc"):
+        try:
+            if (
+                pid.isdigit()
+                and b"chromium" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0]
+            ):
+                pids.append(int(pid))
+        except OSError:
+            continue
+    return pids
+
+
 def chromium_cpu_s() -> float:
     """CPU seconds (user + system) of the running chromium processes."""
     total = 0.0
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
+    for pid in chromium_pids():
         try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
-            if b"chromium" not in cmd.split(b"\0")[0]:
-                continue
             total += proc_stat(Path(f"/proc/{pid}/stat"))[1]
-        except OSError:
+        except OSError:  # it ended
             continue
     return total
 
@@ -124,17 +135,6 @@ def chromium_cpu_s() -> float:
 def own_cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
-
-
-def chromium_pids() -> list[int]:
-    pids = []
-    for pid in os.listdir("/proc"):
-        try:
-            if pid.isdigit() and b"chromium" in Path(f"/proc/{pid}/cmdline").read_bytes():
-                pids.append(int(pid))
-        except OSError:
-            continue
-    return pids
 
 
 class Renice(threading.Thread):
