@@ -1,14 +1,17 @@
 """Image fidelity versus training time on real captures: held-out and training-view PSNR/SSIM.
 
     python bench/real.py --data ../shared/data/dtu_scan24 --downscale 4 --minutes 15 \
-        [--points 5,10] [--views 3] [--set key=value ...] [--iterations N] \
+        [--points 5,10] [--views N] [--train-views 3] [--set key=value ...] [--iterations N] \
         [--output RUN] [--no-fit] [--json out.json] [--plot curves.png]
 
 Runs ``neuralsurf fit DATA --minutes M`` (the schedule laid over the budget; with
 ``--iterations N`` a fixed-step schedule stopped at the budget instead) with snapshots at
-``--points``, then renders ``--views`` held-out views and as many training views (evenly
-spread) at the training resolution from every snapshot and the final checkpoint, and
-reports PSNR and SSIM against the photos. Training-view PSNR beside held-out PSNR tells
+``--points``, then renders every held-out view (or ``--views`` of them, evenly spread) and
+``--train-views`` training views at the training resolution from every snapshot and the final
+checkpoint, and reports PSNR and SSIM against the photos (and, where the capture has masks, the
+PSNR inside them: the object alone). Three of DTU scan 24's seven
+held-out views (0, 24, 48: ``--views 3``, what the README's earlier rows used) put a 60-minute
+run 1.5 dB above all seven. Training-view PSNR beside held-out PSNR tells
 underfitting (both low) from overfitting (training high, held-out low). The snapshots of a
 budget run are points of *that* run, whose schedule is not finished at them: compare runs
 at their own budgets.
@@ -42,22 +45,29 @@ def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dic
     scene = r.data.load(split, r.cfg.downscale)
     occ = r.occupancy()
     chunks = Chunks(r.cfg.render_chunk, "rays")
-    scores = []
-    for i in spread(len(scene), views):
+    scores, on_object = [], []
+    for i in range(len(scene)) if views <= 0 else spread(len(scene), views):
         dist = None if scene.distortion is None else scene.distortion[i]
         with torch.no_grad():
             img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
         scores.append((psnr(pred, gt), ssim(pred, gt)))
-    return {
+        if (mask := scene.mask(i)) is not None:  # the object alone (DTU's masks)
+            m = mask.numpy()
+            on_object.append(psnr(pred[m][None], gt[m][None]))
+    out = {
         f"{split}_psnr": float(np.mean([s[0] for s in scores])),
         f"{split}_ssim": float(np.mean([s[1] for s in scores])),
         f"{split}_views": len(scores),
         f"{split}_psnr_per_view": [round(float(s[0]), 2) for s in scores],
     }
+    if on_object:
+        out[f"{split}_object_psnr"] = float(np.mean(on_object))
+        out[f"{split}_object_psnr_per_view"] = [round(float(v), 2) for v in on_object]
+    return out
 
 
-def measure(run_dir: Path, checkpoint: Path, views: int) -> dict:
+def measure(run_dir: Path, checkpoint: Path, views: int, train_views: int) -> dict:
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     row = {
         "checkpoint": str(checkpoint),
@@ -66,7 +76,7 @@ def measure(run_dir: Path, checkpoint: Path, views: int) -> dict:
     }
     t0 = time.perf_counter()
     row |= image_scores(run_dir, checkpoint, "test", views)
-    row |= image_scores(run_dir, checkpoint, "train", views)
+    row |= image_scores(run_dir, checkpoint, "train", train_views)
     row["eval_s"] = time.perf_counter() - t0
     return row
 
@@ -99,7 +109,8 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=15.0)
     p.add_argument("--iterations", type=int, help="fixed-step schedule, stopped at --minutes")
     p.add_argument("--points", default="", help="snapshot minutes to measure besides the end")
-    p.add_argument("--views", type=int, default=3, help="held-out (and training) views rendered")
+    p.add_argument("--views", type=int, default=0, help="held-out views rendered (0: all)")
+    p.add_argument("--train-views", type=int, default=3, help="training views rendered")
     p.add_argument("--set", action="append", default=[], help="config override for fit")
     p.add_argument("--center", type=float, nargs=3, help="bounding-sphere centre, passed to fit")
     p.add_argument("--radius", type=float, help="bounding-sphere radius, passed to fit")
@@ -136,17 +147,22 @@ def main() -> None:
     for m in points:
         snap = run_dir / "snapshots" / f"min{m:g}.pt"
         if snap.exists():
-            rows.append({"minutes": m, **measure(run_dir, snap, args.views)})
+            rows.append({"minutes": m, **measure(run_dir, snap, args.views, args.train_views)})
             print(json.dumps(rows[-1]), flush=True)
-    final = measure(run_dir, run_dir / CHECKPOINT, args.views)
+    final = measure(run_dir, run_dir / CHECKPOINT, args.views, args.train_views)
     rows.append({"minutes": final["train_minutes"], **final})
     print(json.dumps(rows[-1]), flush=True)
 
-    print(f"\n{'min':>6} {'step':>6} {'test PSNR':>9} {'SSIM':>6} {'train PSNR':>10} {'SSIM':>6}")
+    masked = "test_object_psnr" in rows[-1]
+    print(
+        f"\n{'min':>6} {'step':>6} {'test PSNR':>9} {'SSIM':>6} {'train PSNR':>10} {'SSIM':>6}"
+        + (f" {'test, object':>12}" if masked else "")
+    )
     for r in rows:
         print(
             f"{r['train_minutes']:6.1f} {r['step']:6d} {r['test_psnr']:9.2f} "
             f"{r['test_ssim']:6.3f} {r['train_psnr']:10.2f} {r['train_ssim']:6.3f}"
+            + (f" {r['test_object_psnr']:12.2f}" if masked else "")
         )
     result = {
         "data": args.data,
