@@ -163,7 +163,12 @@ def unpack(message: bytes) -> bytes:
     import zstandard
 
     size, packed = (int.from_bytes(message[k : k + 8], "little") for k in (0, 8))
-    return zstandard.ZstdDecompressor().decompress(message[16 : 16 + packed], max_output_size=size)
+    try:
+        return zstandard.ZstdDecompressor().decompress(
+            message[16 : 16 + packed], max_output_size=size
+        )
+    except zstandard.ZstdError:  # not that layout: nothing to read, and the client reads on
+        return b""
 
 
 class RemoteClient(threading.Thread):
