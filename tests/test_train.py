@@ -24,6 +24,7 @@ from neuralsurf.settings.config import (
     to_dict,
 )
 from neuralsurf.settings.presets import PRESETS, preset
+from neuralsurf.train.losses import rgb_l1
 from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:sphere?views=8&size=24"
@@ -413,3 +414,18 @@ def test_list_settings_names_every_setting_with_its_doc(capsys):
     assert "model.sdf.grid.log2_table = 22 (in [4, 24]): " in "\n".join(lines)
     undocumented = [line for line in lines if line.endswith(": ")]
     assert not undocumented, undocumented
+
+
+def test_with_masks_the_colour_loss_asks_only_for_the_object():
+    """With the mask loss the background network is off, so the scenery's pixels cannot be
+    rendered: as in NeuS, the colour term counts the rays inside the mask alone (before, the
+    whole image was asked for, the scenery's pixels fighting the mask term)."""
+    pred = torch.zeros(6, 3)
+    mask = torch.tensor([True, True, False, True, False, False])
+    target = torch.where(mask[:, None], torch.full((6, 3), 0.25), torch.ones(6, 3))
+    assert torch.isclose(rgb_l1(pred, target, mask), torch.tensor(0.25))
+    assert torch.isclose(rgb_l1(pred, target), torch.tensor(0.625))  # 3 rays at 1, 3 at 0.25
+    scenery = target.clone()
+    scenery[~mask] = 0.5  # whatever the scenery looks like
+    assert rgb_l1(pred, scenery, mask) == rgb_l1(pred, target, mask)
+    assert rgb_l1(pred, target, torch.zeros(6, dtype=torch.bool)) == 0  # no object ray: no NaN

@@ -51,7 +51,9 @@ class ScheduleConfig:
     anneal_end: float = setting(0.1, 0, 1)
     """Fraction of training over which the NeuS cos-annealing ratio goes from 0 to 1."""
     mask_weight: float = setting(0.0, 0, 10000.0)
-    """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off."""
+    """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off. With it
+    the background network is off and the colour loss counts the object's pixels alone (as
+    NeuS's setting with masks): compare such runs by the PSNR inside the masks."""
 
 
 @dataclass

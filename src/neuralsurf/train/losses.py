@@ -12,9 +12,29 @@ if TYPE_CHECKING:
     from neuralsurf.settings.schedules import ScheduleConfig
 
 
-def rgb_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean absolute colour error. pred, target: (R, 3)."""
-    return (pred - target).abs().mean()
+def rgb_l1(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean absolute colour error. pred, target: (R, 3); ``mask`` (R,): over the rays on the
+    object only (NeuS's setting with masks: there is no background model then, so the
+    scenery's pixels cannot be rendered and must not be asked for)."""
+    return _mean_over((pred - target).abs(), mask)
+
+
+def squared_error(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None
+) -> torch.Tensor:
+    """Mean squared colour error (for the logged PSNR), over the object's rays when ``mask``
+    is given, as the colour loss."""
+    return _mean_over((pred - target) ** 2, mask)
+
+
+def _mean_over(err: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of per-ray colour errors (R, 3), over the rays in ``mask`` (R,) when given."""
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype)
+    return (err * m[:, None]).sum() / (err.shape[1] * m.sum().clamp_min(1))
 
 
 def _count(valid: torch.Tensor, count: torch.Tensor | None) -> torch.Tensor:
@@ -68,11 +88,12 @@ def step_loss(
     count: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """A training step's loss and its terms (detached): colour, eikonal, curvature (when the
-    render computed the Laplacian) and mask (when ``mask``, the rays' object mask, is given).
+    render computed the Laplacian) and mask (when ``mask``, the rays' object mask, is given:
+    the colour term then counts the rays on the object alone).
     ``counted``: (R, S) each sample's weight in the per-sample means, ``count`` as in
     :func:`eikonal`."""
     zero = torch.zeros((), device=target.device)
-    l_rgb = rgb_l1(out.rgb, target)
+    l_rgb = rgb_l1(out.rgb, target, mask)
     l_eik = eikonal(out.gradient, counted, count)
     l_curv = zero if out.laplacian is None else curvature(out.laplacian, counted, count)
     l_mask = zero if mask is None else mask_bce(out.opacity, mask)

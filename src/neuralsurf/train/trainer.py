@@ -217,7 +217,10 @@ class Trainer:
         )
         error = None
         if self.pixels.error_map is not None:  # all processes' rays, copied during the backward
-            error = self.group.concat((out.rgb.detach() - target).abs().mean(-1))
+            error = (out.rgb.detach() - target).abs().mean(-1)
+            if mask is not None:  # the colour loss asks nothing of the scenery: no rays there
+                error = error * mask
+            error = self.group.concat(error)
             error = error.to("cpu", non_blocking=True)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -233,7 +236,7 @@ class Trainer:
         return {
             "loss": loss.detach(),
             **parts,
-            "mse": ((out.rgb.detach() - target) ** 2).mean(),
+            "mse": losses.squared_error(out.rgb.detach(), target, mask),
             "lr": lr,
             "inv_s": self.model.inv_s().detach(),
             "active_levels": values.active_levels,
