@@ -37,9 +37,8 @@ def test_every_preset_builds_and_round_trips(name):
     cfg = preset(name)
     assert isinstance(cfg, TrainConfig) and cfg.preset == name
     assert from_dict(TrainConfig, to_dict(cfg)) == cfg
-    assert (
-        from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
-    )  # tuples survive JSON
+    # tuples survive JSON
+    assert from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
 
 
 def test_presets_are_fresh_objects():

@@ -33,8 +33,7 @@ def _mean_over(err: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Mean of per-ray colour errors (R, 3), over the rays in ``mask`` (R,) when given."""
     if mask is None:
         return err.mean()
-    m = mask.to(err.dtype)
-    return (err * m[:, None]).sum() / (err.shape[1] * m.sum().clamp_min(1))
+    return (err * mask.to(err.dtype)[:, None]).sum() / (err.shape[1] * _count(mask, None))
 
 
 def _count(valid: torch.Tensor, count: torch.Tensor | None) -> torch.Tensor:
