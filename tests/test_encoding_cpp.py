@@ -14,7 +14,7 @@ def ext():
     return module
 
 
-@pytest.mark.parametrize("n_points", [1, 7, 1001])
+@pytest.mark.parametrize("n_points", [1, 7, 1001, 2100])
 @pytest.mark.parametrize("features", [1, 2, 8])
 @pytest.mark.parametrize("masked", [False, True])
 def test_forward_and_table_gradient_match_the_reference(ext, n_points, features, masked):

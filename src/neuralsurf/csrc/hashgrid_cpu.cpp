@@ -7,9 +7,16 @@
 // forward:  out[p, l*F + f] = mask[l] * sum_c w_c(p, l) * table[l, idx_c(p, l), f]
 // backward: grad_table[l, idx_c, f] += mask[l] * w_c * grad_out[p, l*F + f]
 // The backward pass parallelises over levels, so no two threads write the same row.
+//
+// The table's rows are read (and written) at random, so each level of each point waits for
+// memory. Both passes work level by level over blocks of points and prefetch the corners of
+// the next block while they use the current one, with the same arithmetic in the same order.
+// On a 2-core CPU: `bench/encoding.py --levels 12` 1.1-1.3M points/s forward + backward
+// against 0.45-0.57M, and a DTU training step resumed at step 4010 134 ms against 195 ms.
 
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -67,6 +74,26 @@ struct Levels {
         mask(m.to(torch::kFloat32).contiguous()) {}
 };
 
+// Points per block of the prefetch pipeline, and per parallel chunk of the forward pass.
+constexpr int64_t kBlock = 32;
+constexpr int64_t kChunk = 1024;
+
+// Corners of level l for the points [p0, min(p0 + kBlock, end)), their rows prefetched
+// (for writing when write is set).
+inline void prepare(const float* xp, int64_t p0, int64_t end, int64_t res, bool dense,
+                    int64_t tsize, const float* rows, int64_t feats, bool write, Corners* cs) {
+  const int64_t p1 = std::min(end, p0 + kBlock);
+  for (int64_t p = p0; p < p1; ++p) {
+    corners(xp + 3 * p, res, dense, tsize, cs[p - p0]);
+    for (int k = 0; k < 8; ++k) {
+      if (write)
+        __builtin_prefetch(rows + cs[p - p0].idx[k] * feats, 1);
+      else
+        __builtin_prefetch(rows + cs[p - p0].idx[k] * feats, 0);
+    }
+  }
+}
+
 }  // namespace
 
 torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor resolutions,
@@ -86,18 +113,27 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
   const bool* dp = lv.dense.data_ptr<bool>();
   const float* mp = lv.mask.data_ptr<float>();
   TORCH_CHECK((tsize & (tsize - 1)) == 0, "the hash table size must be a power of two");
+  const int64_t chunks = (n + kChunk - 1) / kChunk;
 #pragma omp parallel for schedule(static)
-  for (int64_t p = 0; p < n; ++p) {
-    Corners c;
+  for (int64_t ch = 0; ch < chunks; ++ch) {
+    const int64_t q0 = ch * kChunk, q1 = std::min(n, q0 + kChunk);
+    Corners cs[2][kBlock];
     for (int64_t l = 0; l < levels; ++l) {
       if (mp[l] == 0.0f) continue;
-      corners(xp + 3 * p, rp[l], dp[l], tsize, c);
       const float* tl = tp + l * tsize * feats;
-      float* o = op + p * levels * feats + l * feats;
-      for (int64_t f = 0; f < feats; ++f) {
-        float acc = 0.0f;
-        for (int k = 0; k < 8; ++k) acc += tl[c.idx[k] * feats + f] * c.w[k];
-        o[f] = acc * mp[l];
+      prepare(xp, q0, q1, rp[l], dp[l], tsize, tl, feats, false, cs[0]);
+      for (int64_t p0 = q0, cur = 0; p0 < q1; p0 += kBlock, cur ^= 1) {
+        if (p0 + kBlock < q1)
+          prepare(xp, p0 + kBlock, q1, rp[l], dp[l], tsize, tl, feats, false, cs[cur ^ 1]);
+        for (int64_t p = p0; p < std::min(q1, p0 + kBlock); ++p) {
+          const Corners& c = cs[cur][p - p0];
+          float* o = op + p * levels * feats + l * feats;
+          for (int64_t f = 0; f < feats; ++f) {
+            float acc = 0.0f;
+            for (int k = 0; k < 8; ++k) acc += tl[c.idx[k] * feats + f] * c.w[k];
+            o[f] = acc * mp[l];
+          }
+        }
       }
     }
   }
@@ -123,13 +159,17 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
   for (int64_t l = 0; l < levels; ++l) {
     if (mp[l] == 0.0f) continue;
     float* gl = gt + l * tsize * feats;
-    Corners c;
-    for (int64_t p = 0; p < n; ++p) {
-      corners(xp + 3 * p, rp[l], dp[l], tsize, c);
-      const float* g = gp + p * levels * feats + l * feats;
-      for (int k = 0; k < 8; ++k) {
-        const float wk = c.w[k] * mp[l];
-        for (int64_t f = 0; f < feats; ++f) gl[c.idx[k] * feats + f] += wk * g[f];
+    Corners cs[2][kBlock];
+    if (n > 0) prepare(xp, 0, n, rp[l], dp[l], tsize, gl, feats, true, cs[0]);
+    for (int64_t p0 = 0, cur = 0; p0 < n; p0 += kBlock, cur ^= 1) {
+      if (p0 + kBlock < n) prepare(xp, p0 + kBlock, n, rp[l], dp[l], tsize, gl, feats, true, cs[cur ^ 1]);
+      for (int64_t p = p0; p < std::min(n, p0 + kBlock); ++p) {
+        const Corners& c = cs[cur][p - p0];
+        const float* g = gp + p * levels * feats + l * feats;
+        for (int k = 0; k < 8; ++k) {
+          const float wk = c.w[k] * mp[l];
+          for (int64_t f = 0; f < feats; ++f) gl[c.idx[k] * feats + f] += wk * g[f];
+        }
       }
     }
   }
