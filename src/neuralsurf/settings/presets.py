@@ -5,7 +5,8 @@
   laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
   (``sampling.prune_weight``), half of each step's rays go where the colour error is
   (``pixel_sampling``) and the learning rate decays late. 10 minutes of Spot at 200 px: 4682
-  steps, Chamfer 0.0014; 15 minutes of DTU scan 24 at 400 px: 5562 steps, held-out PSNR 26.3 dB.
+  steps, Chamfer 0.0014; 15 minutes of DTU scan 24 at 400 px: 5392 steps, held-out PSNR
+  24.37 dB on its 7 held-out views (26.3 dB on 3 of them on a faster day).
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
