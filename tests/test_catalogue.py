@@ -444,6 +444,10 @@ CASES: dict[str, Case] = {
         ),
         ("val_downscale", "1000", "16x16"),
     ),
+    "fit: a mask loss on a capture without masks": Case(
+        fit_on(capture, "--set", "schedule.mask_weight=0.1"),
+        ("schedule.mask_weight", "no masks", "capture"),
+    ),
     "fit: absurd mesh resolution": Case(
         lambda tmp, run: fit(tmp, TINY_SCENE, "--set", "mesh_resolution=100000"),
         ("mesh_resolution", "got 100000"),

@@ -7,7 +7,7 @@ import os
 import torch
 
 from neuralsurf.data.scene import Scene
-from neuralsurf.errors import NeuralsurfError
+from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.settings.config import TrainConfig
 
 
@@ -17,6 +17,18 @@ def check_processes(cfg: TrainConfig, world: int) -> None:
         raise NeuralsurfError(
             f"rays_per_step={cfg.rays_per_step} must be a multiple of the number of "
             f"processes ({world})"
+        )
+
+
+def check_capture(cfg: TrainConfig, scene: Scene) -> None:
+    """Settings that ask the training views for something they may not have."""
+    weight = cfg.schedule.mask_weight
+    if weight > 0 and not scene.has_masks:
+        # Without this the run would train with the background network off (masks replace it)
+        # and nothing to tell the object from the scenery.
+        raise NeuralsurfError(
+            f"setting 'schedule.mask_weight'={weight} needs a mask for each training view, and "
+            f"{where(scene.root)} has no masks: leave it at 0"
         )
 
 
