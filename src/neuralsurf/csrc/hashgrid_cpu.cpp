@@ -79,18 +79,28 @@ constexpr int64_t kBlock = 32;
 constexpr int64_t kChunk = 1024;
 
 // Corners of level l for the points [p0, min(p0 + kBlock, end)), their rows prefetched
-// (for writing when write is set).
+// (for writing when Write is set).
+template <bool Write>
 inline void prepare(const float* xp, int64_t p0, int64_t end, int64_t res, bool dense,
-                    int64_t tsize, const float* rows, int64_t feats, bool write, Corners* cs) {
+                    int64_t tsize, const float* rows, int64_t feats, Corners* cs) {
   const int64_t p1 = std::min(end, p0 + kBlock);
   for (int64_t p = p0; p < p1; ++p) {
     corners(xp + 3 * p, res, dense, tsize, cs[p - p0]);
-    for (int k = 0; k < 8; ++k) {
-      if (write)
-        __builtin_prefetch(rows + cs[p - p0].idx[k] * feats, 1);
-      else
-        __builtin_prefetch(rows + cs[p - p0].idx[k] * feats, 0);
-    }
+    for (int k = 0; k < 8; ++k) __builtin_prefetch(rows + cs[p - p0].idx[k] * feats, Write);
+  }
+}
+
+// body(p, corners of p) for the points [begin, end) in order, at one level: block by block,
+// the next block's corners computed and its rows prefetched before the current block's use.
+template <bool Write, typename Body>
+inline void visit(const float* xp, int64_t begin, int64_t end, int64_t res, bool dense,
+                  int64_t tsize, const float* rows, int64_t feats, Body body) {
+  Corners cs[2][kBlock];
+  if (begin < end) prepare<Write>(xp, begin, end, res, dense, tsize, rows, feats, cs[0]);
+  for (int64_t p0 = begin, cur = 0; p0 < end; p0 += kBlock, cur ^= 1) {
+    if (p0 + kBlock < end)
+      prepare<Write>(xp, p0 + kBlock, end, res, dense, tsize, rows, feats, cs[cur ^ 1]);
+    for (int64_t p = p0; p < std::min(end, p0 + kBlock); ++p) body(p, cs[cur][p - p0]);
   }
 }
 
@@ -117,24 +127,17 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
 #pragma omp parallel for schedule(static)
   for (int64_t ch = 0; ch < chunks; ++ch) {
     const int64_t q0 = ch * kChunk, q1 = std::min(n, q0 + kChunk);
-    Corners cs[2][kBlock];
     for (int64_t l = 0; l < levels; ++l) {
       if (mp[l] == 0.0f) continue;
       const float* tl = tp + l * tsize * feats;
-      prepare(xp, q0, q1, rp[l], dp[l], tsize, tl, feats, false, cs[0]);
-      for (int64_t p0 = q0, cur = 0; p0 < q1; p0 += kBlock, cur ^= 1) {
-        if (p0 + kBlock < q1)
-          prepare(xp, p0 + kBlock, q1, rp[l], dp[l], tsize, tl, feats, false, cs[cur ^ 1]);
-        for (int64_t p = p0; p < std::min(q1, p0 + kBlock); ++p) {
-          const Corners& c = cs[cur][p - p0];
-          float* o = op + p * levels * feats + l * feats;
-          for (int64_t f = 0; f < feats; ++f) {
-            float acc = 0.0f;
-            for (int k = 0; k < 8; ++k) acc += tl[c.idx[k] * feats + f] * c.w[k];
-            o[f] = acc * mp[l];
-          }
+      visit<false>(xp, q0, q1, rp[l], dp[l], tsize, tl, feats, [&](int64_t p, const Corners& c) {
+        float* o = op + p * levels * feats + l * feats;
+        for (int64_t f = 0; f < feats; ++f) {
+          float acc = 0.0f;
+          for (int k = 0; k < 8; ++k) acc += tl[c.idx[k] * feats + f] * c.w[k];
+          o[f] = acc * mp[l];
         }
-      }
+      });
     }
   }
   return out;
@@ -159,19 +162,13 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
   for (int64_t l = 0; l < levels; ++l) {
     if (mp[l] == 0.0f) continue;
     float* gl = gt + l * tsize * feats;
-    Corners cs[2][kBlock];
-    if (n > 0) prepare(xp, 0, n, rp[l], dp[l], tsize, gl, feats, true, cs[0]);
-    for (int64_t p0 = 0, cur = 0; p0 < n; p0 += kBlock, cur ^= 1) {
-      if (p0 + kBlock < n) prepare(xp, p0 + kBlock, n, rp[l], dp[l], tsize, gl, feats, true, cs[cur ^ 1]);
-      for (int64_t p = p0; p < std::min(n, p0 + kBlock); ++p) {
-        const Corners& c = cs[cur][p - p0];
-        const float* g = gp + p * levels * feats + l * feats;
-        for (int k = 0; k < 8; ++k) {
-          const float wk = c.w[k] * mp[l];
-          for (int64_t f = 0; f < feats; ++f) gl[c.idx[k] * feats + f] += wk * g[f];
-        }
+    visit<true>(xp, 0, n, rp[l], dp[l], tsize, gl, feats, [&](int64_t p, const Corners& c) {
+      const float* g = gp + p * levels * feats + l * feats;
+      for (int k = 0; k < 8; ++k) {
+        const float wk = c.w[k] * mp[l];
+        for (int64_t f = 0; f < feats; ++f) gl[c.idx[k] * feats + f] += wk * g[f];
       }
-    }
+    });
   }
   return grad;
 }
