@@ -20,8 +20,9 @@ def check_processes(cfg: TrainConfig, world: int) -> None:
         )
 
 
-def check_capture(cfg: TrainConfig, scene: Scene) -> None:
-    """Settings that ask the training views for something they may not have."""
+def check_fits(cfg: TrainConfig, scene: Scene, val_scene: Scene) -> None:
+    """Settings that depend on the capture: its training views (``scene``) and the view
+    validation renders (``val_scene``)."""
     weight = cfg.schedule.mask_weight
     if weight > 0 and not scene.has_masks:
         # Without this the run would train with the background network off (masks replace it)
@@ -30,16 +31,12 @@ def check_capture(cfg: TrainConfig, scene: Scene) -> None:
             f"setting 'schedule.mask_weight'={weight} needs a mask for each training view, and "
             f"{where(scene.root)} has no masks: leave it at 0"
         )
-
-
-def check_fits(cfg: TrainConfig, scene: Scene) -> None:
-    """Settings that depend on the capture."""
-    w, h = scene.width // cfg.val_downscale, scene.height // cfg.val_downscale
+    w, h = val_scene.width // cfg.val_downscale, val_scene.height // cfg.val_downscale
     if cfg.val_every > 0 and (w < 1 or h < 1):
         raise NeuralsurfError(
             f"setting 'val_downscale'={cfg.val_downscale} leaves nothing of the "
-            f"{scene.width}x{scene.height} validation view (at most "
-            f"{min(scene.width, scene.height)})"
+            f"{val_scene.width}x{val_scene.height} validation view (at most "
+            f"{min(val_scene.width, val_scene.height)})"
         )
 
 

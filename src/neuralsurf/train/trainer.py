@@ -46,12 +46,7 @@ from neuralsurf.train import losses
 from neuralsurf.train.faults import FaultPolicy, non_finite
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
 from neuralsurf.train.pixels import PixelSampler
-from neuralsurf.train.preflight import (
-    check_capture,
-    check_fits,
-    check_memory,
-    check_processes,
-)
+from neuralsurf.train.preflight import check_fits, check_memory, check_processes
 from neuralsurf.train.run_folder import RunFolder, StepLog
 from neuralsurf.train.stopping import Stopping
 from neuralsurf.train.threads import training_threads
@@ -88,8 +83,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
         self.val_scene = held_out_scene(data, cfg.downscale, self.group.main)
-        check_capture(cfg, self.scene)
-        check_fits(cfg, self.val_scene or self.scene)
+        check_fits(cfg, self.scene, self.val_scene or self.scene)
         self.fingerprint = fingerprint(self.scene)
         if _resume is not None:
             _resume.check_capture(self.fingerprint, run_dir)
