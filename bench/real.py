@@ -31,7 +31,7 @@ import torch
 
 from neuralsurf.checkpoint import CHECKPOINT
 from neuralsurf.chunks import Chunks
-from neuralsurf.eval.image import psnr, ssim
+from neuralsurf.eval.image import psnr, psnr_inside, ssim
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
 
@@ -52,9 +52,9 @@ def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dic
             img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
         scores.append((psnr(pred, gt), ssim(pred, gt)))
-        if (mask := scene.mask(i)) is not None:  # the object alone (DTU's masks)
-            m = mask.numpy()
-            on_object.append(psnr(pred[m][None], gt[m][None]))
+        mask = scene.mask(i)  # the object alone (DTU's masks)
+        if mask is not None and (inside := psnr_inside(pred, gt, mask)) is not None:
+            on_object.append(inside)
     out = {
         f"{split}_psnr": float(np.mean([s[0] for s in scores])),
         f"{split}_ssim": float(np.mean([s[1] for s in scores])),

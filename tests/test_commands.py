@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -39,6 +40,24 @@ def test_eval_images_scores_each_view_once(run, monkeypatch):
     monkeypatch.setattr(eval_command, "psnr", lambda a, b: calls.append(1) or real(a, b))
     assert main(["eval", str(run), "--images", "--max-views", "2"]) == 0
     assert len(calls) == 2  # it was 4: once per view, then again for the mean
+
+
+def test_eval_images_scores_the_object_inside_the_masks(run, tmp_path, monkeypatch):
+    """The synthetic capture has masks: each view and the mean get the PSNR inside them, the
+    one `psnr_inside` gives for that view's render and photo."""
+    import neuralsurf.commands.eval as eval_command
+
+    seen = []
+    real = eval_command.psnr_inside
+    monkeypatch.setattr(
+        eval_command, "psnr_inside", lambda a, b, m: seen.append(real(a, b, m)) or seen[-1]
+    )
+    out = tmp_path / "images.json"
+    assert main(["eval", str(run), "--images", "--max-views", "2", "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert [row["psnr_object"] for row in record["per_view"]] == seen and len(seen) == 2
+    assert record["psnr_object"] == pytest.approx(sum(seen) / 2)
+    assert all(row["psnr_object"] != row["psnr"] for row in record["per_view"])
 
 
 def test_render_never_reaches_the_trainer(run, tmp_path):

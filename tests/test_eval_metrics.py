@@ -19,7 +19,7 @@ from neuralsurf.commands import eval as eval_cmd
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.eval.cull import cull_points
 from neuralsurf.eval.distance import point_to_mesh_distance
-from neuralsurf.eval.image import PSNR_CAP, lpips_or_none, psnr, ssim
+from neuralsurf.eval.image import PSNR_CAP, lpips_or_none, psnr, psnr_inside, ssim
 from neuralsurf.eval.metrics import evaluate_geometry, sample_surface
 from neuralsurf.mesh import Mesh, PointCloud, save_mesh
 
@@ -210,6 +210,21 @@ def test_psnr_and_ssim():
             expected, abs=1e-3
         )
     assert ssim(a, a) == pytest.approx(1.0)
+
+
+def test_psnr_inside_counts_the_masked_pixels_only():
+    rng = np.random.default_rng(1)
+    a = rng.random((30, 40, 3))
+    mask = np.zeros((30, 40), bool)
+    mask[5:20, 10:30] = True
+    b = a.copy()
+    b[mask] = np.clip(a[mask] + 0.1, 0, 1)
+    b[a > 0.9] = a[a > 0.9] - 0.1  # every pixel off by 0.1 inside the mask, some outside too
+    b[~mask] = rng.random(((~mask).sum(), 3))  # the scenery: anything
+    assert psnr_inside(a, b, mask) == pytest.approx(20.0, abs=1e-6)
+    assert psnr_inside(a, b, torch.from_numpy(mask)) == pytest.approx(20.0, abs=1e-6)
+    assert psnr(a, b) < 15.0
+    assert psnr_inside(a, b, np.zeros_like(mask)) is None
 
 
 def test_lpips_is_none_without_the_package(monkeypatch):

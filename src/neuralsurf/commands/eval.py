@@ -12,7 +12,7 @@ from neuralsurf.atomic import atomic_write_json, check_writable
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.eval.cull import scene_filter
-from neuralsurf.eval.image import lpips_or_none, psnr, ssim
+from neuralsurf.eval.image import lpips_or_none, psnr, psnr_inside, ssim
 from neuralsurf.eval.metrics import GeometryMetrics, evaluate_geometry, surface_area
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_geometry, load_mesh
@@ -88,9 +88,12 @@ def format_table(m: GeometryMetrics) -> str:
 
 
 def _image_row(label: str, scores: dict) -> str:
-    """A line of ``eval --images``: PSNR, SSIM and (when computed) LPIPS of a view or the mean."""
+    """A line of ``eval --images``: PSNR, SSIM and (when computed) LPIPS of a view or the mean,
+    and the PSNR inside the capture's mask where it has masks."""
     lpips = "" if scores["lpips"] is None else f"   LPIPS {scores['lpips']:.4f}"
-    return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {scores['ssim']:.4f}{lpips}"
+    inside = scores.get("psnr_object")
+    obj = "" if inside is None else f"   object {inside:6.2f} dB"
+    return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {scores['ssim']:.4f}{lpips}{obj}"
 
 
 def run_images(args: argparse.Namespace) -> int:
@@ -119,16 +122,21 @@ def run_images(args: argparse.Namespace) -> int:
             chunks=chunks,
         )
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
-        rows.append(
-            {
-                "view": scene.image_names[i],
-                "psnr": psnr(pred, gt),
-                "ssim": ssim(pred, gt),
-                "lpips": lpips_or_none(pred, gt),
-            }
-        )
-        print(_image_row(scene.image_names[i], rows[-1]), flush=True)
+        row = {
+            "view": scene.image_names[i],
+            "psnr": psnr(pred, gt),
+            "ssim": ssim(pred, gt),
+            "lpips": lpips_or_none(pred, gt),
+        }
+        # Under the mask loss the scenery is not rendered: the whole image says little there.
+        mask = scene.mask(i)
+        if mask is not None and (inside := psnr_inside(pred, gt, mask)) is not None:
+            row["psnr_object"] = inside
+        rows.append(row)
+        print(_image_row(scene.image_names[i], row), flush=True)
     mean = {k: float(np.mean([row[k] for row in rows])) for k in ("psnr", "ssim")}
+    if all("psnr_object" in row for row in rows):
+        mean["psnr_object"] = float(np.mean([row["psnr_object"] for row in rows]))
     lpips_all = [row["lpips"] for row in rows]
     mean["lpips"] = None if None in lpips_all else float(np.mean(lpips_all))
     mean["n_images"] = n

@@ -34,6 +34,19 @@ def psnr(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor) -> float:
     return min(PSNR_CAP, -10.0 * math.log10(mse))
 
 
+def psnr_inside(
+    a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor
+) -> float | None:
+    """:func:`psnr` over the pixels where ``mask`` (H, W) is true (the object of a capture with
+    masks, as NeuS and Neuralangelo score DTU); None where the mask holds no pixel."""
+    a, b = _image(a), _image(b)
+    m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
+    m = m.to("cpu", torch.bool)
+    if not m.any():
+        return None
+    return psnr(a[m][None], b[m][None])
+
+
 def _gaussian_window(size: int, sigma: float) -> torch.Tensor:
     x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
