@@ -4,9 +4,10 @@
 - ``neuralangelo-fast``: our default for a 2-core CPU: 3000 schedule steps, or the schedule
   laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
   (``sampling.prune_weight``), half of each step's rays go where the colour error is
-  (``pixel_sampling``) and the learning rate decays late. 10 minutes of Spot at 200 px: 4682
-  steps, Chamfer 0.0014; 15 minutes of DTU scan 24 at 400 px: 5392 steps, held-out PSNR
-  24.37 dB on its 7 held-out views (26.3 dB on 3 of them on a faster day).
+  (``pixel_sampling``), the learning rate decays late and the background has NeuS's 32 samples
+  and 10 frequencies. 10 minutes of Spot at 200 px: 4682 steps, Chamfer 0.0014; 15 minutes of
+  DTU scan 24 at 400 px: 5586 and 5681 steps, held-out PSNR 25.15 and 25.00 dB on its 7
+  held-out views (24.36 with the 16-sample, 6-frequency background of before, the same day).
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
@@ -70,7 +71,11 @@ def neuralangelo_fast() -> TrainConfig:
                 feature_dim=64,
             ),
             color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
-            background=BackgroundConfig(samples=16, hidden=64, layers=3, freqs=6),
+            # 15 min of DTU scan 24 at 400 px, all 7 held-out views: 25.15 and 25.00 dB with 32
+            # samples and 10 frequencies (two runs), 24.36 with 16 and 6, 24.28 with 64 and 10:
+            # before, the scenery beyond the sphere (the table's far edge) held 37-59 % of the
+            # error in 4 of the 7 views.
+            background=BackgroundConfig(samples=32, hidden=64, layers=3, freqs=10),
         ),
         sampling=SamplingConfig(
             coarse=32, importance_rounds=2, importance=16, occupancy_res=64, prune_weight=1e-3
