@@ -52,8 +52,7 @@ def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dic
             img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
         scores.append((psnr(pred, gt), ssim(pred, gt)))
-        mask = scene.mask(i)  # the object alone (DTU's masks)
-        if mask is not None and (inside := psnr_inside(pred, gt, mask)) is not None:
+        if (inside := psnr_inside(pred, gt, scene.mask(i))) is not None:  # DTU's object alone
             on_object.append(inside)
     out = {
         f"{split}_psnr": float(np.mean([s[0] for s in scores])),

@@ -219,12 +219,13 @@ def test_psnr_inside_counts_the_masked_pixels_only():
     mask[5:20, 10:30] = True
     b = a.copy()
     b[mask] = np.clip(a[mask] + 0.1, 0, 1)
-    b[a > 0.9] = a[a > 0.9] - 0.1  # every pixel off by 0.1 inside the mask, some outside too
+    b[a > 0.9] = a[a > 0.9] - 0.1  # every pixel inside the mask is off by 0.1
     b[~mask] = rng.random(((~mask).sum(), 3))  # the scenery: anything
     assert psnr_inside(a, b, mask) == pytest.approx(20.0, abs=1e-6)
     assert psnr_inside(a, b, torch.from_numpy(mask)) == pytest.approx(20.0, abs=1e-6)
     assert psnr(a, b) < 15.0
     assert psnr_inside(a, b, np.zeros_like(mask)) is None
+    assert psnr_inside(a, b, None) is None
 
 
 def test_lpips_is_none_without_the_package(monkeypatch):

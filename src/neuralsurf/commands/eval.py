@@ -129,8 +129,7 @@ def run_images(args: argparse.Namespace) -> int:
             "lpips": lpips_or_none(pred, gt),
         }
         # Under the mask loss the scenery is not rendered: the whole image says little there.
-        mask = scene.mask(i)
-        if mask is not None and (inside := psnr_inside(pred, gt, mask)) is not None:
+        if (inside := psnr_inside(pred, gt, scene.mask(i))) is not None:
             row["psnr_object"] = inside
         rows.append(row)
         print(_image_row(scene.image_names[i], row), flush=True)

@@ -13,9 +13,12 @@ PSNR_CAP = 100.0
 """PSNR (dB) reported for identical images, instead of infinity, so results stay JSON numbers."""
 
 
+def _tensor(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).detach()
+
+
 def _image(x: np.ndarray | torch.Tensor) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
-    t = t.detach().to("cpu", torch.float64)
+    t = _tensor(x).to("cpu", torch.float64)
     if t.ndim != 3 or t.shape[-1] != 3:
         raise ValueError(f"expected an (H, W, 3) image, got shape {tuple(t.shape)}")
     return t
@@ -35,13 +38,16 @@ def psnr(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor) -> float:
 
 
 def psnr_inside(
-    a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor
+    a: np.ndarray | torch.Tensor,
+    b: np.ndarray | torch.Tensor,
+    mask: np.ndarray | torch.Tensor | None,
 ) -> float | None:
     """:func:`psnr` over the pixels where ``mask`` (H, W) is true (the object of a capture with
-    masks, as NeuS and Neuralangelo score DTU); None where the mask holds no pixel."""
-    a, b = _image(a), _image(b)
-    m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
-    m = m.to("cpu", torch.bool)
+    masks, as NeuS and Neuralangelo score DTU); None where there is no mask or it holds no
+    pixel."""
+    if mask is None:
+        return None
+    a, b, m = _image(a), _image(b), _tensor(mask).to("cpu", torch.bool)
     if not m.any():
         return None
     return psnr(a[m][None], b[m][None])
