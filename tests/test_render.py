@@ -16,7 +16,12 @@ from neuralsurf.render.neus import (
     weights_from_alpha,
 )
 from neuralsurf.render.occupancy import OccupancyGrid
-from neuralsurf.render.renderer import FieldState, SamplingConfig, render_rays
+from neuralsurf.render.renderer import (
+    FieldState,
+    SamplingConfig,
+    background_depths,
+    render_rays,
+)
 
 
 def alpha_from_ends(sdf_ends: torch.Tensor, inv_s: float) -> torch.Tensor:
@@ -274,6 +279,60 @@ def test_render_with_the_background_network():
     torch.testing.assert_close(out.rgb[2], again.rgb[2], atol=0.05, rtol=0)
     out.rgb.sum().backward()
     assert all(p.grad is not None for p in model.background.parameters())
+
+
+def test_background_samples_beyond_the_sphere_are_even_in_disparity():
+    """A ray that leaves the sphere: NeRF++'s samples, 1/|x| at the stratum centres from 1 to
+    0, all beyond the exit."""
+    o, d = torch.tensor([[0.0, 0.3, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+    near, far, hit = sphere_intersection(o, d)
+    t = background_depths(o, d, far, 16, None)
+    disparity = 1.0 / (o + d * t[..., None]).norm(dim=-1)
+    expected = 1.0 - (torch.arange(16) + 0.5) / 16
+    torch.testing.assert_close(disparity[0], expected, rtol=0, atol=1e-5)
+    assert bool(hit[0]) and torch.all(t >= far[0])
+
+
+def test_background_samples_of_a_missed_ray_come_closer_then_recede():
+    """A ray that misses the sphere (closest approach 1.5 at depth 3) is sampled from the
+    camera on: its disparity rises from 1/|camera| to 1/1.5 and falls to 0 in equal steps,
+    and no sample lies at a radius the ray never reaches (they were put at the camera)."""
+    o, d = torch.tensor([[0.0, 1.5, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+    t = background_depths(o, d, torch.zeros(1), 32, None)[0]
+    radius = (o + d * t[:, None]).norm(dim=-1)
+    assert torch.all(t[1:] > t[:-1]) and t[0] >= 0
+    assert radius.min() >= 1.5 - 1e-5
+    path = (1.0 / 1.5 - 1.0 / o.norm()) + 1.0 / 1.5  # disparity there and back
+    s = 1.0 / radius
+    steps = torch.where(t[1:] <= 3.0, s[1:] - s[:-1], s[:-1] - s[1:])
+    crossing = int((t <= 3.0).sum()) - 1  # the step over the closest approach
+    steps = torch.cat([steps[:crossing], steps[crossing + 1 :]])
+    torch.testing.assert_close(steps, torch.full_like(steps, path / 32), rtol=0, atol=1e-5)
+    assert 8 <= int((t < 3.0).sum()) <= 14  # about 0.37 / 1.03 of the samples in front of it
+
+
+class Wall(torch.nn.Module):
+    """Scenery outside the unit sphere: a red slab across -2.5 < z < -0.5 and a blue backdrop
+    beyond z = 5."""
+
+    def forward(self, x: torch.Tensor, view_dir: torch.Tensor):
+        wall = (x[:, 2] + 1.5).abs() < 1.0
+        density = 200.0 * wall + 1.0 * (x[:, 2] > 5.0)
+        rgb = torch.zeros_like(x)
+        rgb[:, 0], rgb[:, 2] = wall.to(x), (~wall).to(x)
+        return density, rgb
+
+
+@pytest.mark.parametrize("perturb", [False, True])
+def test_scenery_in_front_of_a_missed_rays_closest_approach_is_drawn(perturb):
+    """A ray passing 1.5 from the centre meets a slab at depths 0.5 to 2.5, before its closest
+    approach (depth 3): with 8 samples it shows the slab, not the backdrop behind."""
+    model = tiny_model(background=True)
+    model.background = Wall()
+    o, d = torch.tensor([[0.0, 1.5, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+    out = render_rays(model, o, d, state(), SAMPLING, None, perturb=perturb)
+    assert out.opacity[0] == 0
+    torch.testing.assert_close(out.rgb[0], torch.tensor([1.0, 0.0, 0.0]), rtol=0, atol=1e-3)
 
 
 def test_render_with_an_occupancy_grid():

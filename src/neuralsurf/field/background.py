@@ -1,7 +1,7 @@
 """The background: a small NeRF for the scenery beyond the unit sphere.
 
-Samples are drawn uniformly in disparity 1/|x| in (0, 1) (NeRF++), so far scenery gets as many
-samples as near. Two encodings of a point x with |x| > 1:
+Samples are drawn uniformly in disparity 1/|x| along the part of each ray outside the sphere
+(NeRF++; ``render.renderer.background_depths``), so far scenery gets as many samples as near. Two encodings of a point x with |x| > 1:
 
 - ``fourier`` (NeRF++, the official Neuralangelo): (x/|x|, 1/|x|) in a bounded 4-d space,
   positional-encoded. Its detail is bounded by the highest frequency: with 6 frequencies a

@@ -142,6 +142,46 @@ def _prune(
     return (chosen | lucky).reshape(-1).nonzero()[:, 0], weight
 
 
+def background_depths(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    t_exit: torch.Tensor,
+    samples: int,
+    keys: torch.Tensor | None,
+) -> torch.Tensor:
+    """Depths (R, S), increasing, of the background samples of unit-direction rays (R, 3).
+
+    NeRF++: stratified in disparity 1/|x| along the part of each ray outside the unit sphere,
+    from ``t_exit`` (where the ray leaves the sphere; 0, the camera, for a ray that misses it)
+    to infinity. A ray that leaves the sphere recedes from the centre: its disparity falls from
+    1 to 0. A ray that misses the sphere first comes closer, to its closest approach d > 1,
+    then recedes: its samples follow its disparity up from 1/|camera| to 1/d and down to 0,
+    each disparity step alike, so scenery in front of the closest approach (DTU's near table)
+    gets samples at its own depth and no sample sits at a radius the ray never reaches.
+    """
+    n_rays = rays_o.shape[0]
+    # Position of each sample along the ray's disparity path, in (0, 1).
+    arc = ((torch.arange(samples, device=rays_o.device) + 0.5) / samples).expand(n_rays, samples)
+    if keys is not None:
+        u = keyed_uniform(keys, samples, stream=1).to(arc)
+        arc = arc - (u - 0.5) / samples
+    arc = arc.clamp(1e-4, 1.0 - 1e-4)
+    b = (rays_o * rays_d).sum(-1, keepdim=True)
+    closest = -b  # depth of the closest approach to the centre
+    d2 = ((rays_o * rays_o).sum(-1, keepdim=True) - b * b).clamp_min(1e-12)
+    start = t_exit[:, None]
+    s0 = torch.where(start > 0, 1.0, 1.0 / rays_o.norm(dim=-1, keepdim=True))
+    ahead = closest > start
+    s_top = torch.where(ahead, d2.rsqrt(), s0)  # the disparity at the closest approach
+    rise = s_top - s0
+    a = arc * (rise + s_top)
+    coming = a < rise
+    s = torch.where(coming, s0 + a, s_top - (a - rise))
+    half = (1.0 / (s * s) - d2).clamp_min(0).sqrt()
+    t = torch.where(coming, closest - half, closest + half)
+    return t.clamp_min(start)
+
+
 def _background(
     model: NeuralSurface,
     rays_o: torch.Tensor,
@@ -150,20 +190,9 @@ def _background(
     samples: int,
     keys: torch.Tensor | None,
 ) -> torch.Tensor:
-    """Colour of the scenery beyond the unit sphere (R, 3), NeRF++ inverted-sphere sampling."""
+    """Colour of the scenery outside the unit sphere (R, 3), NeRF++ inverted-sphere sampling."""
     n_rays = rays_o.shape[0]
-    s = (torch.arange(samples, device=rays_o.device) + 0.5) / samples
-    s = s.flip(0).expand(n_rays, samples)
-    if keys is not None:
-        u = keyed_uniform(keys, samples, stream=1).to(s)
-        s = (s + (u - 0.5) / samples).clamp(1e-4, 1.0 - 1e-4)
-    r = 1.0 / s  # radii > 1, increasing along the ray
-    b = (rays_o * rays_d).sum(-1, keepdim=True)
-    disc = b * b - (rays_o * rays_o).sum(-1, keepdim=True) + r * r
-    t = -b + disc.clamp_min(0).sqrt()
-    valid = (disc > 0) & (t > t_exit[:, None])
-    t = torch.where(valid, t, t_exit[:, None])
-    t, _ = torch.sort(t, -1)
+    t = background_depths(rays_o, rays_d, t_exit, samples, keys)
     pts = rays_o[:, None] + rays_d[:, None] * t[..., None]
     dirs = rays_d[:, None].expand_as(pts)
     density, rgb = model.background(pts.reshape(-1, 3), dirs.reshape(-1, 3))
