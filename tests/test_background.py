@@ -53,3 +53,17 @@ def test_the_hash_grid_holds_detail_the_fast_fourier_background_blurs():
     assert fourier > 0.6 * stripes, fourier
     assert grid < 0.3 * fourier, (grid, fourier)
     assert math.isfinite(grid)
+
+
+def test_without_view_dependence_each_point_has_one_colour():
+    """``view_degree=0``: the colour head sees no view direction, so one point looks the same
+    from every side; with the default degree 3 it does not."""
+    x = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1) * 3.0
+    a = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    b = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    for degree, same in ((0, True), (3, False)):
+        torch.manual_seed(0)
+        model = BackgroundNeRF(BackgroundConfig(hidden=16, layers=2, freqs=4, view_degree=degree))
+        (density_a, rgb_a), (density_b, rgb_b) = model(x, a), model(x, b)
+        torch.testing.assert_close(density_a, density_b, rtol=0, atol=0)
+        assert torch.equal(rgb_a, rgb_b) == same

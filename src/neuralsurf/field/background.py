@@ -1,7 +1,8 @@
 """The background: a small NeRF for the scenery beyond the unit sphere.
 
 Samples are drawn uniformly in disparity 1/|x| along the part of each ray outside the sphere
-(NeRF++; ``render.renderer.background_depths``), so far scenery gets as many samples as near. Two encodings of a point x with |x| > 1:
+(NeRF++; ``render.renderer.background_depths``), so far scenery gets as many samples as near.
+Two encodings of a point x with |x| > 1:
 
 - ``fourier`` (NeRF++, the official Neuralangelo): (x/|x|, 1/|x|) in a bounded 4-d space,
   positional-encoded. Its detail is bounded by the highest frequency: with 6 frequencies a
@@ -51,6 +52,9 @@ class BackgroundConfig:
     """Width of the hidden layers."""
     layers: int = setting(4, 1, 32)
     """Number of hidden layers of the density trunk."""
+    view_degree: int = setting(3, 0, 3)
+    """Spherical-harmonics degree of the view direction the colour head sees (NeRF++: the
+    direction itself; 0: none, the scenery's colour depends on where it is alone)."""
 
 
 def fourier4(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -81,7 +85,9 @@ class BackgroundNeRF(nn.Module):
         self.trunk = nn.Sequential(*trunk)
         self.density = nn.Linear(cfg.hidden, 1)
         self.color = nn.Sequential(
-            nn.Linear(cfg.hidden + 16, cfg.hidden // 2), nn.ReLU(), nn.Linear(cfg.hidden // 2, 3)
+            nn.Linear(cfg.hidden + (cfg.view_degree + 1) ** 2, cfg.hidden // 2),
+            nn.ReLU(),
+            nn.Linear(cfg.hidden // 2, 3),
         )
 
     def encode(self, points: torch.Tensor) -> torch.Tensor:
@@ -93,5 +99,6 @@ class BackgroundNeRF(nn.Module):
     def forward(self, points: torch.Tensor, view_dir: torch.Tensor):
         h = self.trunk(self.encode(points))
         density = torch.nn.functional.softplus(self.density(h)[:, 0])
-        rgb = torch.sigmoid(self.color(torch.cat([h, spherical_harmonics(view_dir, 3)], -1)))
+        view = spherical_harmonics(view_dir, self.cfg.view_degree)
+        rgb = torch.sigmoid(self.color(torch.cat([h, view], -1)))
         return density, rgb
