@@ -54,7 +54,9 @@ class BackgroundConfig:
     """Number of hidden layers of the density trunk."""
     view_degree: int = setting(3, 0, 3)
     """Spherical-harmonics degree of the view direction the colour head sees (NeRF++: the
-    direction itself; 0: none, the scenery's colour depends on where it is alone)."""
+    direction itself; 0: none, the scenery's colour depends on where it is alone). 15 minutes
+    of DTU scan 24 with 0: held-out PSNR 23.71 dB against 24.97-25.15 with 3 (the object alike,
+    24.88 dB inside the masks; the scenery worse in 6 of the 7 views)."""
 
 
 def fourier4(x: torch.Tensor, freqs: int) -> torch.Tensor:
