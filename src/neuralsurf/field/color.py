@@ -1,14 +1,23 @@
-"""The colour network: (x, normal, view direction in SH, SDF feature, appearance) -> rgb."""
+"""The colour network: (x, normal, view direction in SH, SDF feature, appearance) -> rgb.
+
+Optionally the network reads a hash grid of its own at x (``ColorConfig.encoding``), so the
+surface's texture need not be held by the SDF's features, which also shape the geometry.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
 from torch import nn
 
 from neuralsurf.bounds import setting
+from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig
+
+
+def _color_grid() -> HashGridConfig:
+    return HashGridConfig(levels=12, features=2, log2_table=19, min_res=16, max_res=1024)
 
 
 @dataclass
@@ -21,6 +30,13 @@ class ColorConfig:
     """Number of hidden layers (official: 4)."""
     sh_degree: int = setting(3, 0, 3)
     """View directions are encoded with real spherical harmonics of bands 0..sh_degree."""
+    encoding: Literal["none", "hashgrid"] = "none"
+    """``hashgrid``: the network also reads a hash grid of its own at the sample's position
+    (all its levels from the first step), for texture finer than the SDF's features hold;
+    ``none``: the SDF's feature alone, as the official code."""
+    grid: HashGridConfig = field(default_factory=_color_grid)
+    """Settings of that hash grid over the unit sphere's cube (when ``encoding`` is
+    ``hashgrid``)."""
     appearance_dim: int = setting(0, 0, 1024)
     """Size of the per-image appearance embedding (official: 8 where lighting varies; 0 = off)."""
     precision: Literal["fp32", "bf16"] = "fp32"
@@ -67,7 +83,9 @@ class ColorNetwork(nn.Module):
     def __init__(self, cfg: ColorConfig, feature_dim: int, n_images: int):
         super().__init__()
         self.cfg = cfg
-        in_dim = 3 + 3 + (cfg.sh_degree + 1) ** 2 + feature_dim + cfg.appearance_dim
+        self.grid = HashGrid(cfg.grid) if cfg.encoding == "hashgrid" else None
+        grid_dim = 0 if self.grid is None else self.grid.out_dim
+        in_dim = 3 + 3 + (cfg.sh_degree + 1) ** 2 + feature_dim + grid_dim + cfg.appearance_dim
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-2], dims[1:-1], strict=True):
@@ -87,6 +105,8 @@ class ColorNetwork(nn.Module):
         image_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
         parts = [x, normal, spherical_harmonics(view_dir, self.cfg.sh_degree), feature]
+        if self.grid is not None:
+            parts.append(self.grid(((x.detach() + 1.0) * 0.5).clamp(0.0, 1.0)))
         if self.appearance is not None:
             if image_index is None:  # novel views and mesh colours: the mean appearance
                 code = self.appearance.weight.mean(0, keepdim=True).expand(x.shape[0], -1)
