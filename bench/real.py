@@ -31,7 +31,7 @@ import torch
 
 from neuralsurf.checkpoint import CHECKPOINT
 from neuralsurf.chunks import Chunks
-from neuralsurf.eval.image import psnr, psnr_inside, ssim
+from neuralsurf.eval.image import psnr, psnr_inside, ssim_or_none
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
 
@@ -51,12 +51,14 @@ def image_scores(run_dir: Path, checkpoint: Path, split: str, views: int) -> dic
         with torch.no_grad():
             img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt = img.rgb.numpy(), scene.image(i).numpy()
-        scores.append((psnr(pred, gt), ssim(pred, gt)))
+        scores.append((psnr(pred, gt), ssim_or_none(pred, gt)))
         if (inside := psnr_inside(pred, gt, scene.mask(i))) is not None:  # DTU's object alone
             on_object.append(inside)
     out = {
         f"{split}_psnr": float(np.mean([s[0] for s in scores])),
-        f"{split}_ssim": float(np.mean([s[1] for s in scores])),
+        f"{split}_ssim": None
+        if any(s[1] is None for s in scores)
+        else float(np.mean([s[1] for s in scores])),
         f"{split}_views": len(scores),
         f"{split}_psnr_per_view": [round(float(s[0]), 2) for s in scores],
     }
@@ -157,10 +159,14 @@ def main() -> None:
         f"\n{'min':>6} {'step':>6} {'test PSNR':>9} {'SSIM':>6} {'train PSNR':>10} {'SSIM':>6}"
         + (f" {'test, object':>12}" if masked else "")
     )
+
+    def sim(value: float | None) -> str:  # None: images smaller than SSIM's window
+        return f"{'n/a':>6}" if value is None else f"{value:6.3f}"
+
     for r in rows:
         print(
             f"{r['train_minutes']:6.1f} {r['step']:6d} {r['test_psnr']:9.2f} "
-            f"{r['test_ssim']:6.3f} {r['train_psnr']:10.2f} {r['train_ssim']:6.3f}"
+            f"{sim(r['test_ssim'])} {r['train_psnr']:10.2f} {sim(r['train_ssim'])}"
             + (f" {r['test_object_psnr']:12.2f}" if masked else "")
         )
     result = {

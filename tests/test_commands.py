@@ -81,3 +81,16 @@ print("loaded:", " ".join(sorted(m for m in sys.modules if m.startswith("neurals
     loaded = set(line.split()[1:])
     assert {"neuralsurf.run", "neuralsurf.checkpoint", "neuralsurf.settings.config"} <= loaded
     assert not [m for m in loaded if m.startswith("neuralsurf.train")], loaded
+
+
+def test_eval_images_of_a_capture_smaller_than_the_ssim_window(tmp_path, capsys):
+    """SSIM's 11-pixel window does not fit 8-pixel images: no SSIM (said, and null in the
+    JSON), the PSNR as always, and no traceback."""
+    folder = tmp_path / "run"
+    Trainer(tiny_config(2), DataSpec("synthetic:torus?views=9&size=8"), folder).fit(progress=False)
+    out = tmp_path / "images.json"
+    assert main(["eval", str(folder), "--images", "--max-views", "2", "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["ssim"] is None and [row["ssim"] for row in record["per_view"]] == [None] * 2
+    assert all(row["psnr"] > 0 for row in record["per_view"])
+    assert "SSIM n/a" in capsys.readouterr().out

@@ -333,3 +333,12 @@ def test_precision_and_recall_do_not_depend_on_max_dist():
     assert 0.2 < exact.precision < 0.95  # samples on both sides of tau
     assert bounded.precision == exact.precision and bounded.recall == exact.recall
     assert bounded.n_pred_excluded > 0  # the far ones are left out of the means only
+
+
+def test_ssim_or_none_is_ssim_where_the_window_fits():
+    from neuralsurf.eval.image import ssim, ssim_or_none
+
+    g = np.random.default_rng(0)
+    a, b = g.random((12, 16, 3)), g.random((12, 16, 3))
+    assert ssim_or_none(a, b) == ssim(a, b)
+    assert ssim_or_none(a[:10], b[:10]) is None  # 10 rows: the 11-pixel window does not fit

@@ -12,7 +12,7 @@ from neuralsurf.atomic import atomic_write_json, check_writable
 from neuralsurf.chunks import Chunks
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.eval.cull import scene_filter
-from neuralsurf.eval.image import lpips_or_none, psnr, psnr_inside, ssim
+from neuralsurf.eval.image import lpips_or_none, psnr, psnr_inside, ssim_or_none
 from neuralsurf.eval.metrics import GeometryMetrics, evaluate_geometry, surface_area
 from neuralsurf.mesh.extract import Mesh
 from neuralsurf.mesh.io import load_geometry, load_mesh
@@ -93,7 +93,9 @@ def _image_row(label: str, scores: dict) -> str:
     lpips = "" if scores["lpips"] is None else f"   LPIPS {scores['lpips']:.4f}"
     inside = scores.get("psnr_object")
     obj = "" if inside is None else f"   object {inside:6.2f} dB"
-    return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {scores['ssim']:.4f}{lpips}{obj}"
+    # SSIM's 11-pixel window does not fit an image smaller than that.
+    sim = "n/a   " if scores["ssim"] is None else f"{scores['ssim']:.4f}"
+    return f"{label:<24} PSNR {scores['psnr']:6.2f} dB   SSIM {sim}{lpips}{obj}"
 
 
 def run_images(args: argparse.Namespace) -> int:
@@ -125,7 +127,7 @@ def run_images(args: argparse.Namespace) -> int:
         row = {
             "view": scene.image_names[i],
             "psnr": psnr(pred, gt),
-            "ssim": ssim(pred, gt),
+            "ssim": ssim_or_none(pred, gt),
             "lpips": lpips_or_none(pred, gt),
         }
         # Under the mask loss the scenery is not rendered: the whole image says little there.
@@ -133,7 +135,9 @@ def run_images(args: argparse.Namespace) -> int:
             row["psnr_object"] = inside
         rows.append(row)
         print(_image_row(scene.image_names[i], row), flush=True)
-    mean = {k: float(np.mean([row[k] for row in rows])) for k in ("psnr", "ssim")}
+    mean = {"psnr": float(np.mean([row["psnr"] for row in rows]))}
+    ssim_all = [row["ssim"] for row in rows]
+    mean["ssim"] = None if None in ssim_all else float(np.mean(ssim_all))
     if all("psnr_object" in row for row in rows):
         mean["psnr_object"] = float(np.mean([row["psnr_object"] for row in rows]))
     lpips_all = [row["lpips"] for row in rows]

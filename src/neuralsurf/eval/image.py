@@ -92,6 +92,16 @@ def ssim(
     return float(s.mean())
 
 
+def ssim_or_none(
+    a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor, window: int = 11
+) -> float | None:
+    """:func:`ssim`, or None for images smaller than its window on a side (a tiny capture),
+    where SSIM is not defined."""
+    if min(_image(a).shape[:2]) < window:
+        return None
+    return ssim(a, b, window)
+
+
 @functools.cache
 def _lpips_model(net: str):
     import lpips

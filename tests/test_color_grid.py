@@ -1,0 +1,97 @@
+"""The colour network's own hash grid (``model.color.encoding=hashgrid``): what it reads, what
+it learns, and a run that uses it end to end (training, resume, mesh colours)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from tiny import tiny_config
+
+from neuralsurf.data.spec import DataSpec
+from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.errors import NeuralsurfError
+from neuralsurf.field.color import ColorConfig, ColorNetwork
+from neuralsurf.run import open_run
+from neuralsurf.settings.config import TrainConfig, apply_overrides
+from neuralsurf.train.trainer import Trainer
+
+SCENE = "synthetic:sphere?views=8&size=24"
+GRID = HashGridConfig(levels=3, features=2, log2_table=10, min_res=4, max_res=16, backend="torch")
+
+
+def _inputs(n: int = 256, feature_dim: int = 8):
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(n, 3, generator=g) * 1.6 - 0.8
+    normal = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    view = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    return x, normal, view, torch.randn(n, feature_dim, generator=g)
+
+
+def _network(encoding: str) -> ColorNetwork:
+    torch.manual_seed(0)
+    cfg = ColorConfig(hidden=16, layers=1, encoding=encoding, grid=GRID)
+    return ColorNetwork(cfg, feature_dim=8, n_images=1)
+
+
+def test_the_colour_reads_its_grid_at_the_point():
+    net = _network("hashgrid")
+    assert net.mlp[0].in_features == _network("none").mlp[0].in_features + 3 * 2
+    x, normal, view, feature = _inputs()
+    before = net(x, normal, view, feature)
+    with torch.no_grad():
+        net.grid.table.add_(torch.randn_like(net.grid.table))
+    after = net(x, normal, view, feature)
+    assert (after - before).abs().max() > 1e-3  # the table's values reach the colour
+
+
+def test_the_grid_learns_and_gives_the_points_no_gradient():
+    net = _network("hashgrid")
+    x, normal, view, feature = _inputs()
+    x.requires_grad_(True)
+    # Only the grid's part of the input path: the MLP's xyz columns zeroed.
+    with torch.no_grad():
+        net.mlp[0].weight[:, :3] = 0.0
+    net(x, normal, view, feature).sum().backward()
+    assert net.grid.table.grad is not None and net.grid.table.grad.abs().sum() > 0
+    assert x.grad is None or x.grad.abs().max() == 0  # the colour moves no point
+
+
+def test_encoding_and_grid_are_settings():
+    cfg = apply_overrides(
+        TrainConfig(), ["model.color.encoding=hashgrid", "model.color.grid.max_res=2048"]
+    )
+    assert cfg.model.color.encoding == "hashgrid" and cfg.model.color.grid.max_res == 2048
+    with pytest.raises(NeuralsurfError, match="model.color.encoding"):
+        apply_overrides(TrainConfig(), ["model.color.encoding=fourier"])
+
+
+def test_a_run_with_a_colour_grid_trains_resumes_and_colours_its_mesh(tmp_path):
+    extra = [
+        "model.color.encoding=hashgrid",
+        "model.color.grid.levels=3",
+        "model.color.grid.log2_table=10",
+        "model.color.grid.min_res=4",
+        "model.color.grid.max_res=16",
+    ]
+    cfg = tiny_config(4, "schedule.decay_at=[]", "schedule.anneal_end=0", *extra)
+    a = Trainer(cfg, DataSpec(SCENE), tmp_path / "a")
+    a.fit(progress=False)
+    short = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, iterations=3))
+    Trainer(short, DataSpec(SCENE), tmp_path / "b").fit(progress=False)
+    b = Trainer.resume(tmp_path / "b")
+    assert b.cfg.model.color.encoding == "hashgrid"
+    b.cfg.schedule.iterations = 4
+    b.fit(progress=False)
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert "color.grid.table" in sa
+    for k in sa:
+        torch.testing.assert_close(sb[k], sa[k], rtol=0, atol=1e-6, msg=k)
+    table = a.model.color.grid.table
+    assert (table - table.mean()).abs().max() > 1e-3  # trained away from its 1e-4 start
+
+    run = open_run(tmp_path / "a")
+    mesh = run.mesh(resolution=24, colors=True)
+    assert len(mesh.faces) > 0
+    assert mesh.colors is not None and mesh.colors.shape == mesh.vertices.shape
