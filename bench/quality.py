@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,6 +29,9 @@ from neuralsurf.eval.metrics import evaluate_geometry
 from neuralsurf.mesh import keep_largest_component, load_mesh
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
+
+sys.path.insert(0, str(Path(__file__).parent))
+import children  # noqa: E402  (beside this file)
 
 
 def measure(run_dir: Path, checkpoint: Path, gt, resolution: int, tau: float) -> dict:
@@ -88,7 +90,7 @@ def main() -> None:
     if not args.no_fit:
         print(" ".join(cmd), flush=True)
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True)
+        children.check(cmd)
         fit_wall = time.perf_counter() - t0
 
     gt = load_mesh(args.gt or Path(args.data) / "gt_mesh.ply")

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,9 @@ from neuralsurf.chunks import Chunks
 from neuralsurf.eval.image import psnr, psnr_inside, ssim_or_none
 from neuralsurf.native import use_cpu_settings
 from neuralsurf.run import open_run
+
+sys.path.insert(0, str(Path(__file__).parent))
+import children  # noqa: E402  (beside this file)
 
 
 def spread(n: int, k: int) -> list[int]:
@@ -141,7 +143,7 @@ def main() -> None:
     if not args.no_fit:
         print(" ".join(cmd), flush=True)
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True)
+        children.check(cmd)
         fit_wall = time.perf_counter() - t0
 
     rows = []

@@ -42,7 +42,8 @@ import torch
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).parent))
-import relief_scene  # noqa: E402  (beside this file)
+import children  # noqa: E402  (beside this file)
+import relief_scene  # noqa: E402
 
 BLENDER_SCRIPT = Path(__file__).with_name("relief_blender.py")
 
@@ -75,7 +76,7 @@ def generate(data_dir: Path, views: int, test_views: int, size: int, samples: in
     print(" ".join(cmd), flush=True)
     log = tmp / "blender.log"
     with open(log, "w") as f:
-        if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode != 0:
+        if children.run(cmd, stdout=f, stderr=subprocess.STDOUT) != 0:
             raise SystemExit(f"relief.py: Blender failed, see {log}")
     info = {
         "r0": relief_scene.R0,
@@ -209,7 +210,7 @@ def render_panel(gt, pred, data_dir: Path, out: Path, size: int = 400) -> None:
 def neuralsurf(*args: str) -> None:
     cmd = [sys.executable, "-m", "neuralsurf", *args]
     print(" ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    children.check(cmd)
 
 
 def main() -> None:

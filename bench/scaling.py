@@ -20,6 +20,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).parent))
+import children  # noqa: E402  (beside this file)
+
 
 def measure(nproc: int, args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
@@ -30,7 +33,7 @@ def measure(nproc: int, args: argparse.Namespace) -> dict:
         cmd += ["--set", "val_every=0", "--set", "checkpoint_every=0", "--set", "log_every=10"]
         for s in args.set:
             cmd += ["--set", s]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        children.check(cmd, stdout=subprocess.DEVNULL)
         rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
         cfg = json.loads((run / "config.json").read_text())
     rows = [r for r in rows if "loss" in r and r["step"] > args.skip]
