@@ -430,6 +430,15 @@ CASES: dict[str, Case] = {
         ),
         ("model.sdf.grid", "GiB"),
     ),
+    "fit: a colour hash table larger than memory": Case(
+        lambda tmp, run: fit(
+            tmp,
+            TINY_SCENE,
+            *("--set", "model.color.encoding=hashgrid", "--set", "model.color.grid.levels=32"),
+            *("--set", "model.color.grid.log2_table=24", "--set", "model.color.grid.features=16"),
+        ),
+        ("model.color.grid", "GiB"),
+    ),
     "fit: C++ grid with analytical gradients": Case(
         lambda tmp, run: fit(
             tmp,

@@ -7,6 +7,7 @@ import os
 import torch
 
 from neuralsurf.data.scene import Scene
+from neuralsurf.encoding.hashgrid import HashGridConfig
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.settings.config import TrainConfig
 
@@ -40,21 +41,36 @@ def check_fits(cfg: TrainConfig, scene: Scene, val_scene: Scene) -> None:
         )
 
 
+def _hash_grids(cfg: TrainConfig) -> list[tuple[str, HashGridConfig]]:
+    """The hash grids a run of ``cfg`` allocates, with their settings' names."""
+    model = cfg.model
+    grids = []
+    if model.sdf.encoding == "hashgrid":
+        grids.append(("model.sdf.grid", model.sdf.grid))
+    if model.color.encoding == "hashgrid":
+        grids.append(("model.color.grid", model.color.grid))
+    if model.background.encoding == "hashgrid" and model.background.enabled is not False:
+        grids.append(("model.background.grid", model.background.grid))
+    return grids
+
+
 def check_memory(cfg: TrainConfig, device: torch.device) -> None:
-    """Refuse a hash table that cannot fit before allocating it: parameters, gradient and
-    AdamW's two moments, four float32 copies (an upper bound: dense levels use less)."""
-    grid = cfg.model.sdf.grid
-    if cfg.model.sdf.encoding != "hashgrid":
+    """Refuse hash tables that cannot fit before allocating them: parameters, gradient and
+    AdamW's two moments, four float32 copies of each (an upper bound: dense levels use
+    less), for every grid of the run together."""
+    sizes = [(4 * 4 * g.levels * g.features * 2**g.log2_table, n, g) for n, g in _hash_grids(cfg)]
+    if not sizes:
         return
-    need = 4 * 4 * grid.levels * grid.features * 2**grid.log2_table
+    need = sum(size for size, _, _ in sizes)
     if device.type == "cuda":
         have = torch.cuda.get_device_properties(device).total_memory
     else:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > 0.8 * have:
+        _, name, grid = max(sizes, key=lambda s: s[0])  # the largest, to lower first
         raise NeuralsurfError(
-            f"settings 'model.sdf.grid' (levels {grid.levels} x features {grid.features} x "
-            f"2^{grid.log2_table} entries) need {need / 2**30:.1f} GiB for the hash table and its "
-            f"optimiser state, more than this {device.type} device's {have / 2**30:.1f} GiB: "
-            "lower log2_table"
+            f"settings '{name}' (levels {grid.levels} x features {grid.features} x "
+            f"2^{grid.log2_table} entries) need {need / 2**30:.1f} GiB for the hash tables and "
+            f"their optimiser state, more than this {device.type} device's "
+            f"{have / 2**30:.1f} GiB: lower log2_table"
         )
