@@ -135,13 +135,15 @@ def run_images(args: argparse.Namespace) -> int:
             row["psnr_object"] = inside
         rows.append(row)
         print(_image_row(scene.image_names[i], row), flush=True)
-    mean = {"psnr": float(np.mean([row["psnr"] for row in rows]))}
-    ssim_all = [row["ssim"] for row in rows]
-    mean["ssim"] = None if None in ssim_all else float(np.mean(ssim_all))
+
+    def mean_of(key: str) -> float | None:  # None where a view has none (no LPIPS, no SSIM)
+        values = [row[key] for row in rows]
+        return None if None in values else float(np.mean(values))
+
+    mean = {"psnr": mean_of("psnr"), "ssim": mean_of("ssim")}
     if all("psnr_object" in row for row in rows):
-        mean["psnr_object"] = float(np.mean([row["psnr_object"] for row in rows]))
-    lpips_all = [row["lpips"] for row in rows]
-    mean["lpips"] = None if None in lpips_all else float(np.mean(lpips_all))
+        mean["psnr_object"] = mean_of("psnr_object")
+    mean["lpips"] = mean_of("lpips")
     mean["n_images"] = n
     no_lpips = "   (LPIPS: install the lpips package)" if mean["lpips"] is None else ""
     print(_image_row(f"mean of {n} views", mean) + no_lpips)

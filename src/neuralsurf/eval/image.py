@@ -97,7 +97,7 @@ def ssim_or_none(
 ) -> float | None:
     """:func:`ssim`, or None for images smaller than its window on a side (a tiny capture),
     where SSIM is not defined."""
-    if min(_image(a).shape[:2]) < window:
+    if min(a.shape[:2]) < window:  # the shape alone: ssim converts the images itself
         return None
     return ssim(a, b, window)
 
