@@ -214,7 +214,10 @@ def write_neus_capture(
     for i in range(len(rig)):
         write_rgb(root / "image" / f"{i:06d}.png", rig.width, rig.height, seed=i)
         factor = (-1.0) ** i * (0.5 + i)
-        cams[f"world_mat_{i}"] = factor * projection(rig.K[i], rig.c2w[i])
+        # NeuS's K has its pixel centres at integer coordinates, half a pixel before ours.
+        K = rig.K[i].copy()
+        K[:2, 2] -= 0.5
+        cams[f"world_mat_{i}"] = factor * projection(K, rig.c2w[i])
         cams[f"scale_mat_{i}"] = scale_mat
     np.savez(root / "cameras_sphere.npz", **cams)
     if masks:

@@ -13,7 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from builders import make_rig, neus_mask, scale_matrix
+from builders import make_rig, neus_mask, projection, scale_matrix, write_rgb
 from PIL import Image
 
 from neuralsurf import NeuralsurfError, load_scene
@@ -260,6 +260,31 @@ def test_neus_decomposes_world_mats(write_neus):
         uv, _ = project(torch.from_numpy(p_n), scene.K[i].double(), scene.c2w[i].double())
         world = p_n @ S[:3, :3].T + S[:3, 3]
         np.testing.assert_allclose(uv.numpy(), rig.project(i, world)[0], atol=1e-4)
+
+
+def test_neus_pixel_rays_go_where_neus_casts_them(tmp_path):
+    """NeuS casts the ray of pixel (i, j) through K^-1 (i, j, 1): its pixel centres are at
+    integer coordinates, half a pixel before neuralsurf's, so the loader moves the principal
+    point and the rays of every pixel stay NeuS's."""
+    rig = make_rig(n=3, K=NEUS_K)
+    K_neus = NEUS_K.copy()
+    cams = {}
+    for i in range(len(rig)):
+        write_rgb(tmp_path / "image" / f"{i:06d}.png", rig.width, rig.height, seed=i)
+        cams[f"world_mat_{i}"] = projection(K_neus, rig.c2w[i])
+        cams[f"scale_mat_{i}"] = scale_matrix((0, 0, 0), 1.0)
+    np.savez(tmp_path / "cameras_sphere.npz", **cams)
+    cap = load_capture(tmp_path)
+    np.testing.assert_allclose(cap.K[:, :2, 2], np.tile(NEUS_K[:2, 2] + 0.5, (3, 1)), atol=1e-6)
+    scene = load_scene(tmp_path, split="all")
+    cols, rows = np.meshgrid(np.arange(rig.width), np.arange(rig.height))
+    pix = np.stack([cols.ravel(), rows.ravel()], -1)
+    for i in range(len(rig)):
+        _, d = scene.rays(i, torch.from_numpy(pix))
+        cam = np.c_[pix, np.ones(len(pix))] @ np.linalg.inv(K_neus).T  # NeuS's ray, camera axes
+        want = cam @ rig.c2w[i][:3, :3].T
+        want /= np.linalg.norm(want, axis=-1, keepdims=True)
+        np.testing.assert_allclose(d.double().numpy(), want, atol=1e-5)
 
 
 def test_neus_images_masks_and_splits(write_neus):

@@ -3,6 +3,12 @@
 For view i, ``world_mat_i`` is the 3x4 projection ``K [R | t]`` (padded to 4x4) in the world
 frame and ``scale_mat_i`` maps the unit sphere onto the region of interest
 (``world = scale_mat @ normalised``), so it defines the normalised frame directly.
+
+NeuS and IDR cast the ray of pixel (i, j) through the integer point (i, j) of ``K``: their
+pixel centres are at integer coordinates (OpenCV's convention, and DTU's calibration's).
+neuralsurf puts a pixel's centre at (i + 0.5, j + 0.5), so the loader moves the principal
+point by half a pixel (:data:`PIXEL_CENTRE`); without it every ray is half a pixel off at full
+resolution.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ from neuralsurf.errors import NeuralsurfError, where
 CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
 IMAGE_DIRS = ("image", "images")
 SUFFIXES = {".png", ".jpg", ".jpeg"}
+PIXEL_CENTRE = 0.5
+"""Where the format's K puts the centre of the top-left pixel, in neuralsurf's coordinates
+(whose top-left pixel covers [0, 1) x [0, 1)): the principal point moves by this much."""
 
 
 def detect(path: Path) -> bool:
@@ -153,6 +162,7 @@ def load(path: Path) -> Capture:
         if abs(np.linalg.det(world[:3, :3])) < 1e-12:
             raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' is singular")
         K, c2w = decompose_projection(world[:3, :4])
+        K[:2, 2] += PIXEL_CENTRE * K[2, 2]
         Ks.append(K)
         c2ws.append(c2w)
     region = None
