@@ -15,6 +15,8 @@ from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.color import ColorConfig, ColorNetwork
 from neuralsurf.run import open_run
 from neuralsurf.settings.config import TrainConfig, apply_overrides
+from neuralsurf.settings.presets import preset
+from neuralsurf.train import preflight
 from neuralsurf.train.trainer import Trainer
 
 SCENE = "synthetic:sphere?views=8&size=24"
@@ -95,3 +97,24 @@ def test_a_run_with_a_colour_grid_trains_resumes_and_colours_its_mesh(tmp_path):
     mesh = run.mesh(resolution=24, colors=True)
     assert len(mesh.faces) > 0
     assert mesh.colors is not None and mesh.colors.shape == mesh.vertices.shape
+
+
+def test_memory_check_names_every_grid_largest_first(monkeypatch):
+    """Several grids that together do not fit: the message gives the total and each grid's
+    share, the largest (the one to lower first) first."""
+    cfg = apply_overrides(  # the SDF's 12 x 2 x 2^19, the colour's 12 x 2 x 2^20
+        preset("neuralangelo-fast"),
+        ["model.color.encoding=hashgrid", "model.color.grid.log2_table=20"],
+    )
+    sdf, color = cfg.model.sdf.grid, cfg.model.color.grid
+    need = sum(16 * g.levels * g.features * 2**g.log2_table for g in (sdf, color))
+    pages = {"SC_PAGE_SIZE": 4096, "SC_PHYS_PAGES": need // 4096}  # less than 1.25x the need
+    monkeypatch.setattr(preflight.os, "sysconf", pages.__getitem__)
+    with pytest.raises(NeuralsurfError) as err:
+        preflight.check_memory(cfg, torch.device("cpu"))
+    msg = str(err.value)
+    assert f"need {need / 2**30:.1f} GiB" in msg
+    assert msg.index("'model.color.grid'") < msg.index("'model.sdf.grid'")  # 2^20 before 2^19
+    assert "lower log2_table" in msg
+    pages["SC_PHYS_PAGES"] = 2 * need // 4096  # fits
+    preflight.check_memory(cfg, torch.device("cpu"))

@@ -56,8 +56,8 @@ def _hash_grids(cfg: TrainConfig) -> list[tuple[str, HashGridConfig]]:
 
 def check_memory(cfg: TrainConfig, device: torch.device) -> None:
     """Refuse hash tables that cannot fit before allocating them: parameters, gradient and
-    AdamW's two moments, four float32 copies of each (an upper bound: dense levels use
-    less), for every grid of the run together."""
+    AdamW's two moments, four float32 copies of each (every level holds 2^log2_table rows),
+    for every grid of the run together; the message names each grid, the largest first."""
     sizes = [(4 * 4 * g.levels * g.features * 2**g.log2_table, n, g) for n, g in _hash_grids(cfg)]
     if not sizes:
         return
@@ -67,10 +67,14 @@ def check_memory(cfg: TrainConfig, device: torch.device) -> None:
     else:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > 0.8 * have:
-        _, name, grid = max(sizes, key=lambda s: s[0])  # the largest, to lower first
+        # The largest first: the one to lower first.
+        parts = ", ".join(
+            f"'{name}' {size / 2**30:.1f} GiB (levels {g.levels} x features {g.features} x "
+            f"2^{g.log2_table} entries)"
+            for size, name, g in sorted(sizes, key=lambda s: -s[0])
+        )
         raise NeuralsurfError(
-            f"settings '{name}' (levels {grid.levels} x features {grid.features} x "
-            f"2^{grid.log2_table} entries) need {need / 2**30:.1f} GiB for the hash tables and "
-            f"their optimiser state, more than this {device.type} device's "
-            f"{have / 2**30:.1f} GiB: lower log2_table"
+            f"the hash tables and their optimiser state need {need / 2**30:.1f} GiB, more than "
+            f"80 % of this {device.type} device's {have / 2**30:.1f} GiB: {parts}; lower "
+            "log2_table"
         )
