@@ -33,12 +33,15 @@ class ColorConfig:
     encoding: Literal["none", "hashgrid"] = "none"
     """``hashgrid``: the network also reads a hash grid of its own at the sample's position
     (all its levels from the first step), for texture finer than the SDF's features hold;
-    ``none``: the SDF's feature alone, as the official code. Measured on a 2-core CPU the same
-    day, side by side: 15 minutes of DTU scan 24 at 400 px, 3621 steps against 4110, held-out
-    PSNR 24.05 dB against 23.92 (all 7 views), inside DTU's masks 25.18 against 24.17, SSIM
-    0.827 against 0.783, training views 27.35 against 26.13; 10 minutes of Spot at 200 px,
-    4051 steps against 5102, Chamfer 0.00134 against 0.00128; 15 minutes of the fox at 270 px,
-    3367 steps against 4500, held-out PSNR 27.71 against 27.18 (3 views)."""
+    ``none``: the SDF's feature alone, as the official code. 15 minutes of DTU scan 24 at
+    400 px on a 2-core CPU, each run beside one of the default the same day (one on the first
+    day, two on the second, the 2^17 table in one of them): inside DTU's masks 25.18 against
+    24.17 dB, 25.56 and 25.33 against 24.57; SSIM +0.03 to +0.05; training views +1.1 to
+    +1.4 dB; but the whole held-out image 24.05 against 23.92, 24.19 and 24.34 against 24.46:
+    the scenery loses what the object gains (in view 8 the grey of the base plate bleeds onto
+    the white table), with 8-12 % fewer steps. 10 minutes of Spot at 200 px: Chamfer 0.00134
+    against 0.00128; 15 minutes of the fox at 270 px: held-out PSNR 27.71 against 27.18 dB
+    (3 views)."""
     grid: HashGridConfig = field(default_factory=_color_grid)
     """Settings of that hash grid over the unit sphere's cube (when ``encoding`` is
     ``hashgrid``)."""
