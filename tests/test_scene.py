@@ -267,7 +267,7 @@ def test_neus_pixel_rays_go_where_neus_casts_them(tmp_path):
     integer coordinates, half a pixel before neuralsurf's, so the loader moves the principal
     point and the rays of every pixel stay NeuS's."""
     rig = make_rig(n=3, K=NEUS_K)
-    K_neus = NEUS_K.copy()
+    K_neus = NEUS_K  # what the file holds, in NeuS's convention
     cams = {}
     for i in range(len(rig)):
         write_rgb(tmp_path / "image" / f"{i:06d}.png", rig.width, rig.height, seed=i)

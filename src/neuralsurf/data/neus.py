@@ -162,7 +162,7 @@ def load(path: Path) -> Capture:
         if abs(np.linalg.det(world[:3, :3])) < 1e-12:
             raise NeuralsurfError(f"{where(cam_file)}: 'world_mat_{i}' is singular")
         K, c2w = decompose_projection(world[:3, :4])
-        K[:2, 2] += PIXEL_CENTRE * K[2, 2]
+        K[:2, 2] += PIXEL_CENTRE  # decompose_projection returns K with K[2, 2] = 1
         Ks.append(K)
         c2ws.append(c2w)
     region = None
