@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from builders import SAMPLING, sphere_model, state, tiny_model
@@ -333,6 +335,48 @@ def test_scenery_in_front_of_a_missed_rays_closest_approach_is_drawn(perturb):
     out = render_rays(model, o, d, state(), SAMPLING, None, perturb=perturb)
     assert out.opacity[0] == 0
     torch.testing.assert_close(out.rgb[0], torch.tensor([1.0, 0.0, 0.0]), rtol=0, atol=1e-3)
+
+
+class Counting(torch.nn.Module):
+    """A background network that counts the points it is asked for."""
+
+    def __init__(self, inner: torch.nn.Module):
+        super().__init__()
+        self.inner, self.points = inner, 0
+
+    def forward(self, x: torch.Tensor, view_dir: torch.Tensor):
+        self.points += x.shape[0]
+        return self.inner(x, view_dir)
+
+
+def test_the_background_behind_an_opaque_object_is_not_evaluated():
+    """``background_cutoff``: rays the sphere hides (transmittance ~1e-5) get no background
+    samples; every ray's colour stays within the cutoff of the full render, the others' alike,
+    and the background still receives its gradients from the rays it shows."""
+    model = sphere_model()
+    background = tiny_model(background=True).background
+    model.background = Counting(background)
+    model.cfg.background = tiny_model(background=True).cfg.background
+    y = torch.linspace(-0.9, 0.9, 16)
+    o = torch.stack([torch.zeros(16), y, torch.full((16,), -3.0)], -1)
+    d = torch.tensor([[0.0, 0.0, 1.0]]).expand(16, 3)
+    hidden = y.abs() < 0.45  # these rays cross the opaque sphere of radius 0.5
+    full = render_rays(
+        model, o, d, state(eps=1e-3), SAMPLING, None, perturb=True, ray_keys=torch.arange(16)
+    )
+    all_points, model.background.points = model.background.points, 0
+    cut = dataclasses.replace(SAMPLING, background_cutoff=1e-3)
+    part = render_rays(
+        model, o, d, state(eps=1e-3), cut, None, perturb=True, ray_keys=torch.arange(16)
+    )
+    samples = model.cfg.background.samples
+    assert all_points == 16 * samples
+    assert model.background.points == int((~hidden).sum()) * samples
+    assert torch.all(1.0 - full.opacity[hidden] < 1e-3)
+    torch.testing.assert_close(part.rgb, full.rgb, rtol=0, atol=1e-3)
+    torch.testing.assert_close(part.rgb[~hidden], full.rgb[~hidden], rtol=0, atol=1e-6)
+    part.rgb.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in background.parameters())
 
 
 def test_render_with_an_occupancy_grid():

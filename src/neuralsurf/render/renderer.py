@@ -53,6 +53,10 @@ class SamplingConfig:
     """Chance that a sample below ``prune_weight`` is evaluated anyway (its eikonal and
     curvature terms weighted by 1 / this), so the regularisers still see the empty space and
     a surface the estimate misses still gets gradients."""
+    background_cutoff: float = setting(0.0, 0, 1)
+    """The background network is evaluated only for the rays whose transmittance past the
+    object is above this; behind the others it counts as black (their colour moves by at most
+    this much). 0: every ray, as the official code does."""
 
 
 @dataclass
@@ -203,6 +207,27 @@ def _background(
     return (w[..., None] * rgb).sum(1)
 
 
+def _visible_background(
+    model: NeuralSurface,
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    t_exit: torch.Tensor,
+    keys: torch.Tensor | None,
+    transmittance: torch.Tensor,
+    cutoff: float,
+) -> torch.Tensor:
+    """The scenery's colour (R, 3) of the rays whose transmittance past the object (R,) is
+    above ``cutoff``, black for the rest (all of them are evaluated when it is 0). The network
+    runs even on no ray, so that every process of a multi-process run uses its parameters."""
+    samples = model.cfg.background.samples
+    if cutoff <= 0:
+        return _background(model, rays_o, rays_d, t_exit, samples, keys)
+    seen = (transmittance > cutoff).nonzero()[:, 0]
+    sub_keys = None if keys is None else keys[seen]
+    bg = _background(model, rays_o[seen], rays_d[seen], t_exit[seen], samples, sub_keys)
+    return bg.new_zeros((rays_o.shape[0], 3)).index_copy(0, seen, bg)
+
+
 def render_rays(
     model: NeuralSurface,
     rays_o: torch.Tensor,
@@ -305,8 +330,9 @@ def render_rays(
     color = scatter((weights[..., None] * rgb).sum(1))
     rest = scatter(trans[:, -1:], 1.0)
     if model.background is not None:
-        bg = _background(model, rays_o, rays_d, t_exit, model.cfg.background.samples, keys)
-        color = color + rest * bg
+        color = color + rest * _visible_background(
+            model, rays_o, rays_d, t_exit, keys, rest[:, 0].detach(), sampling.background_cutoff
+        )
     elif background_color is not None:
         color = color + rest * background_color.to(color)
     normal = scatter((weights[..., None] * normals).sum(1))
