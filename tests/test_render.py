@@ -22,8 +22,11 @@ from neuralsurf.render.renderer import (
     FieldState,
     SamplingConfig,
     background_depths,
+    distortion,
     render_rays,
 )
+from neuralsurf.settings.schedules import ScheduleConfig
+from neuralsurf.train.losses import step_loss
 
 
 def alpha_from_ends(sdf_ends: torch.Tensor, inv_s: float) -> torch.Tensor:
@@ -526,3 +529,35 @@ def test_orbit_cameras_are_upright_and_look_at_the_origin():
         assert float(-r[:, 1] @ train_up) > 0.5  # image up is world up
         to_origin = -m[:3, 3] / m[:3, 3].norm()
         assert float(r[:, 2] @ to_origin) > 0.999
+
+
+def test_distortion_is_mip_nerf_360s_double_sum():
+    """The O(S) prefix-sum form equals the double sum over sample pairs; weight in one
+    interval costs a third of its width, the same weight spread over the ray far more."""
+    torch.manual_seed(0)
+    w = torch.rand(5, 12) / 12
+    s = torch.sort(torch.rand(5, 12), -1).values
+    pairs = (w[:, :, None] * w[:, None, :] * (s[:, :, None] - s[:, None, :]).abs()).sum((1, 2))
+    torch.testing.assert_close(distortion(w, s, 0.1), pairs + (w * w).sum(-1) * 0.1 / 3)
+    centres = ((torch.arange(10) + 0.5) / 10)[None]
+    peak = torch.zeros(1, 10)
+    peak[0, 4] = 1.0
+    torch.testing.assert_close(distortion(peak, centres, 0.1), torch.tensor([0.1 / 3]))
+    assert distortion(torch.full((1, 10), 0.1), centres, 0.1) > 9 * distortion(peak, centres, 0.1)
+
+
+def test_the_distortion_loss_counts_the_scenery_a_ray_shows():
+    """Each ray's background distortion is weighted by its transmittance past the object: the
+    rays the opaque sphere hides add nothing; ``distortion_weight`` adds the mean to the loss."""
+    model = sphere_model()
+    model.background = tiny_model(background=True).background
+    model.cfg.background = tiny_model(background=True).cfg.background
+    o, d = rays()
+    out = render_rays(model, o, d, state(eps=1e-3), SAMPLING, None, perturb=True)
+    assert out.background_distortion.shape == (4,)
+    assert out.background_distortion[0] < 1e-4 * out.background_distortion[2]
+    target = torch.zeros(4, 3)
+    counted = out.valid
+    off = step_loss(out, target, None, ScheduleConfig(), 0.0, counted)[0]
+    on = step_loss(out, target, None, ScheduleConfig(distortion_weight=0.5), 0.0, counted)[0]
+    torch.testing.assert_close(on - off, 0.5 * out.background_distortion.mean())

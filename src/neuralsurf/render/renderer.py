@@ -85,6 +85,9 @@ class RenderOutput:
     # (A, S) weight of each sample in the per-sample losses when the final pass was pruned
     # (0: left out, 1 / prune_keep: kept by chance); None: every valid sample counts once.
     sample_weight: torch.Tensor | None = None
+    # (R,) the distortion of the background's weights along each ray, times the ray's
+    # transmittance past the object; None without a background network.
+    background_distortion: torch.Tensor | None = None
 
 
 def _sample_depths(
@@ -153,7 +156,20 @@ def background_depths(
     samples: int,
     keys: torch.Tensor | None,
 ) -> torch.Tensor:
-    """Depths (R, S), increasing, of the background samples of unit-direction rays (R, 3).
+    """Depths (R, S), increasing, of the background samples of unit-direction rays (R, 3)
+    (:func:`background_samples` without their positions on the disparity path)."""
+    return background_samples(rays_o, rays_d, t_exit, samples, keys)[1]
+
+
+def background_samples(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    t_exit: torch.Tensor,
+    samples: int,
+    keys: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The background samples of unit-direction rays (R, 3): each one's position along its
+    ray's disparity path in (0, 1) and its depth, both (R, S) and increasing.
 
     NeRF++: stratified in disparity 1/|x| along the part of each ray outside the unit sphere,
     from ``t_exit`` (where the ray leaves the sphere; 0, the camera, for a ray that misses it)
@@ -183,7 +199,7 @@ def background_depths(
     s = torch.where(coming, s0 + a, s_top - (a - rise))
     half = (1.0 / (s * s) - d2).clamp_min(0).sqrt()
     t = torch.where(coming, closest - half, closest + half)
-    return t.clamp_min(start)
+    return arc, t.clamp_min(start)
 
 
 def _background(
@@ -194,9 +210,10 @@ def _background(
     samples: int,
     keys: torch.Tensor | None,
 ) -> torch.Tensor:
-    """Colour of the scenery outside the unit sphere (R, 3), NeRF++ inverted-sphere sampling."""
+    """Colour of the scenery outside the unit sphere (R, 3), NeRF++ inverted-sphere sampling,
+    and its distortion (R,) (:func:`distortion`, over the samples' disparity path)."""
     n_rays = rays_o.shape[0]
-    t = background_depths(rays_o, rays_d, t_exit, samples, keys)
+    arc, t = background_samples(rays_o, rays_d, t_exit, samples, keys)
     pts = rays_o[:, None] + rays_d[:, None] * t[..., None]
     dirs = rays_d[:, None].expand_as(pts)
     density, rgb = model.background(pts.reshape(-1, 3), dirs.reshape(-1, 3))
@@ -204,7 +221,18 @@ def _background(
     delta = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], 1e10)], -1)
     alpha = 1.0 - torch.exp(-density * delta)
     w, _ = weights_from_alpha(alpha)
-    return (w[..., None] * rgb).sum(1)
+    return (w[..., None] * rgb).sum(1), distortion(w, arc, 1.0 / samples)
+
+
+def distortion(w: torch.Tensor, s: torch.Tensor, width: float) -> torch.Tensor:
+    """mip-NeRF 360's distortion of each ray (R,): sum_ij w_i w_j |s_i - s_j| + 1/3 sum_i
+    w_i^2 width, for weights w (R, S) at increasing positions s (R, S), each the centre of an
+    interval of ``width``. Small when the weight sits in one short stretch (a surface),
+    large when it is smeared along the ray (fog); computed in O(S) with prefix sums."""
+    before = torch.cumsum(w, -1) - w
+    moment_before = torch.cumsum(w * s, -1) - w * s
+    pairs = 2.0 * (w * (s * before - moment_before)).sum(-1)
+    return pairs + (w * w).sum(-1) * (width / 3.0)
 
 
 def _visible_background(
@@ -218,14 +246,16 @@ def _visible_background(
 ) -> torch.Tensor:
     """The scenery's colour (R, 3) of the rays whose transmittance past the object (R,) is
     above ``cutoff``, black for the rest (all of them are evaluated when it is 0). The network
-    runs even on no ray, so that every process of a multi-process run uses its parameters."""
+    runs even on no ray, so that every process of a multi-process run uses its parameters.
+    Also each ray's distortion of the background's weights (R,), 0 where not evaluated."""
     samples = model.cfg.background.samples
     if cutoff <= 0:
         return _background(model, rays_o, rays_d, t_exit, samples, keys)
     seen = (transmittance > cutoff).nonzero()[:, 0]
     sub_keys = None if keys is None else keys[seen]
-    bg = _background(model, rays_o[seen], rays_d[seen], t_exit[seen], samples, sub_keys)
-    return bg.new_zeros((rays_o.shape[0], 3)).index_copy(0, seen, bg)
+    bg, dist = _background(model, rays_o[seen], rays_d[seen], t_exit[seen], samples, sub_keys)
+    n = rays_o.shape[0]
+    return bg.new_zeros((n, 3)).index_copy(0, seen, bg), dist.new_zeros(n).index_copy(0, seen, dist)
 
 
 def render_rays(
@@ -329,10 +359,14 @@ def render_rays(
 
     color = scatter((weights[..., None] * rgb).sum(1))
     rest = scatter(trans[:, -1:], 1.0)
+    bg_distortion = None
     if model.background is not None:
-        color = color + rest * _visible_background(
+        bg, bg_distortion = _visible_background(
             model, rays_o, rays_d, t_exit, keys, rest[:, 0].detach(), sampling.background_cutoff
         )
+        color = color + rest * bg
+        # What the scenery's smear costs a ray, by the share of its light the scenery gives.
+        bg_distortion = bg_distortion * rest[:, 0].detach()
     elif background_color is not None:
         color = color + rest * background_color.to(color)
     normal = scatter((weights[..., None] * normals).sum(1))
@@ -340,7 +374,7 @@ def render_rays(
     opacity = scatter(weights.sum(-1))
     lap = None if der.laplacian is None else dense(der.laplacian)
     return RenderOutput(
-        color, depth, normal, opacity, weights, grad, lap, valid, sel, sample_weight
+        color, depth, normal, opacity, weights, grad, lap, valid, sel, sample_weight, bg_distortion
     )
 
 

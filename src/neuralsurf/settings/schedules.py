@@ -50,6 +50,10 @@ class ScheduleConfig:
     """Linear warm-up of the curvature weight."""
     anneal_end: float = setting(0.1, 0, 1)
     """Fraction of training over which the NeuS cos-annealing ratio goes from 0 to 1."""
+    distortion_weight: float = setting(0.0, 0, 10000.0)
+    """Weight of mip-NeRF 360's distortion loss on the background network's weights along each
+    ray (over the disparity path of its samples, times the ray's transmittance past the
+    object): it draws the scenery's density into surfaces rather than fog; 0 = off."""
     mask_weight: float = setting(0.0, 0, 10000.0)
     """Weight of the optional mask loss (binary cross-entropy on opacity); 0 = off. With it
     the background network is off and the colour loss counts the object's pixels alone (as

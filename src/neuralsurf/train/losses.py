@@ -1,4 +1,4 @@
-"""Losses: L1 colour, eikonal, curvature, and the optional mask loss."""
+"""Losses: L1 colour, eikonal, curvature, and the optional distortion and mask losses."""
 
 from __future__ import annotations
 
@@ -87,7 +87,8 @@ def step_loss(
     count: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """A training step's loss and its terms (detached): colour, eikonal, curvature (when the
-    render computed the Laplacian) and mask (when ``mask``, the rays' object mask, is given:
+    render computed the Laplacian), the background's distortion (logged whatever its weight)
+    and mask (when ``mask``, the rays' object mask, is given:
     the colour term then counts the rays on the object alone).
     ``counted``: (R, S) each sample's weight in the per-sample means, ``count`` as in
     :func:`eikonal`."""
@@ -96,10 +97,20 @@ def step_loss(
     l_eik = eikonal(out.gradient, counted, count)
     l_curv = zero if out.laplacian is None else curvature(out.laplacian, counted, count)
     l_mask = zero if mask is None else mask_bce(out.opacity, mask)
+    bg = out.background_distortion
+    l_dist = zero if bg is None else bg.mean()
     loss = l_rgb + schedule.eikonal_weight * l_eik
+    if bg is not None and schedule.distortion_weight > 0:
+        loss = loss + schedule.distortion_weight * l_dist
     if out.laplacian is not None:
         loss = loss + curvature_weight * l_curv
     if mask is not None:
         loss = loss + schedule.mask_weight * l_mask
-    parts = {"rgb_l1": l_rgb, "eikonal": l_eik, "curvature": l_curv, "mask": l_mask}
+    parts = {
+        "rgb_l1": l_rgb,
+        "eikonal": l_eik,
+        "curvature": l_curv,
+        "mask": l_mask,
+        "distortion": l_dist,
+    }
     return loss, {k: v.detach() for k, v in parts.items()}
