@@ -103,7 +103,9 @@ def neuralangelo_fast() -> TrainConfig:
         # 15 min of DTU scan 24 at 400 px: held-out PSNR 26.28 dB against 24.50 uniformly.
         pixel_sampling="error",
         rays_per_step=512,
-        val_every=500,
+        # A validation render counts as training time: 6.6 s each late in a 15-minute DTU run
+        # (200x150 px); every 500 steps, they and the checkpoints took 66 s of its 900.
+        val_every=1000,
         checkpoint_every=500,
         mesh_resolution=512,
     )
