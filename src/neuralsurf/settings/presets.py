@@ -5,9 +5,10 @@
   laid over ``fit --minutes M``; the final pass evaluates only the samples that carry weight
   (``sampling.prune_weight``), half of each step's rays go where the colour error is
   (``pixel_sampling``), the learning rate decays late and the background has NeuS's 32 samples
-  and 10 frequencies. 10 minutes of Spot at 200 px: 4682 steps, Chamfer 0.0014; 15 minutes of
-  DTU scan 24 at 400 px: 5586 and 5681 steps, held-out PSNR 25.15 and 25.00 dB on its 7
-  held-out views (24.36 with the 16-sample, 6-frequency background of before, the same day).
+  and 10 frequencies, evaluated only behind rays the object does not hide; 2 rounds of 8
+  importance samples. 10 minutes of Spot at 200 px: 8216 steps, Chamfer 0.00096; 15 minutes
+  of DTU scan 24 at 400 px: 8929 steps, held-out PSNR 24.58 dB on its 7 held-out views (object
+  25.23); 15 minutes of the fox: 7221 steps, 27.90 dB on 3 held-out views.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
@@ -79,10 +80,13 @@ def neuralangelo_fast() -> TrainConfig:
         ),
         # The background is not evaluated behind what the object hides: 11 % faster steps at
         # the end of a 15-minute DTU run (156 against 138 ms), colours within 1e-3.
+        # 8 importance samples a round, not 16: 44-75 % more steps in the same minutes
+        # (2026-12-24: DTU 15 min 8929 against 6178-6500 steps, object 25.23 against
+        # 25.01-25.11 dB; fox 15 min 27.90 against 27.34; Spot 10 min Chamfer 0.00096).
         sampling=SamplingConfig(
             coarse=32,
             importance_rounds=2,
-            importance=16,
+            importance=8,
             occupancy_res=64,
             prune_weight=1e-3,
             background_cutoff=1e-3,
