@@ -356,10 +356,10 @@ def test_the_background_behind_an_opaque_object_is_not_evaluated():
     """``background_cutoff``: rays the sphere hides (transmittance ~1e-5) get no background
     samples; every ray's colour stays within the cutoff of the full render, the others' alike,
     and the background still receives its gradients from the rays it shows."""
-    model = sphere_model()
-    background = tiny_model(background=True).background
+    model, scenery = sphere_model(), tiny_model(background=True)
+    background = scenery.background
     model.background = Counting(background)
-    model.cfg.background = tiny_model(background=True).cfg.background
+    model.cfg.background = scenery.cfg.background
     y = torch.linspace(-0.9, 0.9, 16)
     o = torch.stack([torch.zeros(16), y, torch.full((16,), -3.0)], -1)
     d = torch.tensor([[0.0, 0.0, 1.0]]).expand(16, 3)
@@ -549,9 +549,8 @@ def test_distortion_is_mip_nerf_360s_double_sum():
 def test_the_distortion_loss_counts_the_scenery_a_ray_shows():
     """Each ray's background distortion is weighted by its transmittance past the object: the
     rays the opaque sphere hides add nothing; ``distortion_weight`` adds the mean to the loss."""
-    model = sphere_model()
-    model.background = tiny_model(background=True).background
-    model.cfg.background = tiny_model(background=True).cfg.background
+    model, scenery = sphere_model(), tiny_model(background=True)
+    model.background, model.cfg.background = scenery.background, scenery.cfg.background
     o, d = rays()
     out = render_rays(model, o, d, state(eps=1e-3), SAMPLING, None, perturb=True)
     assert out.background_distortion.shape == (4,)

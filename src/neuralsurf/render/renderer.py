@@ -209,7 +209,7 @@ def _background(
     t_exit: torch.Tensor,
     samples: int,
     keys: torch.Tensor | None,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Colour of the scenery outside the unit sphere (R, 3), NeRF++ inverted-sphere sampling,
     and its distortion (R,) (:func:`distortion`, over the samples' disparity path)."""
     n_rays = rays_o.shape[0]
@@ -243,7 +243,7 @@ def _visible_background(
     keys: torch.Tensor | None,
     transmittance: torch.Tensor,
     cutoff: float,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The scenery's colour (R, 3) of the rays whose transmittance past the object (R,) is
     above ``cutoff``, black for the rest (all of them are evaluated when it is 0). The network
     runs even on no ray, so that every process of a multi-process run uses its parameters.
@@ -361,12 +361,13 @@ def render_rays(
     rest = scatter(trans[:, -1:], 1.0)
     bg_distortion = None
     if model.background is not None:
+        past = rest[:, 0].detach()
         bg, bg_distortion = _visible_background(
-            model, rays_o, rays_d, t_exit, keys, rest[:, 0].detach(), sampling.background_cutoff
+            model, rays_o, rays_d, t_exit, keys, past, sampling.background_cutoff
         )
         color = color + rest * bg
         # What the scenery's smear costs a ray, by the share of its light the scenery gives.
-        bg_distortion = bg_distortion * rest[:, 0].detach()
+        bg_distortion = bg_distortion * past
     elif background_color is not None:
         color = color + rest * background_color.to(color)
     normal = scatter((weights[..., None] * normals).sum(1))
