@@ -462,15 +462,28 @@ def test_pruning_evaluates_the_samples_near_the_surface_and_renders_the_same():
     torch.testing.assert_close(g, torch.ones_like(g), atol=0.01, rtol=0)
 
 
-def test_pruning_is_for_training_only():
-    """Renders without jitter (validation, eval, meshing colours) evaluate every sample."""
+def test_renders_are_pruned_only_when_asked():
+    """Renders without jitter (validation, render, eval, the viewer) evaluate every sample unless
+    ``render_prune_weight`` is set; then the samples that carry weight alone, none by chance,
+    and the colour stays within the pruning's tolerance."""
     model = sphere_model()
     o, d = many_rays(32)
     pruned = SamplingConfig(coarse=16, importance_rounds=2, importance=8, prune_weight=1e-3)
-    out = render_rays(model, o, d, state(eps=1e-3), pruned, BG, perturb=False)
-    ref = render_rays(model, o, d, state(eps=1e-3), SAMPLING, BG, perturb=False)
+    s = state(eps=1e-3)
+    out = render_rays(model, o, d, s, pruned, BG, perturb=False)
+    ref = render_rays(model, o, d, s, SAMPLING, BG, perturb=False)
     assert out.sample_weight is None
     torch.testing.assert_close(out.rgb, ref.rgb, rtol=0, atol=0)
+
+    fast = dataclasses.replace(pruned, render_prune_weight=1e-3)
+    a = render_rays(model, o, d, s, fast, BG, perturb=False)
+    b = render_rays(model, o, d, s, fast, BG, perturb=False)
+    torch.testing.assert_close(a.rgb, b.rgb, rtol=0, atol=0)  # deterministic
+    evaluated = a.gradient.norm(dim=-1) > 0
+    assert evaluated.float().mean() < 0.5 * ref.valid.float().mean()
+    assert torch.all(ref.weights[~evaluated] < 1e-3)
+    torch.testing.assert_close(a.rgb, ref.rgb, atol=0.01, rtol=0)
+    torch.testing.assert_close(a.opacity, ref.opacity, atol=0.01, rtol=0)
 
 
 def test_render_view_shapes_and_background():

@@ -45,14 +45,20 @@ class SamplingConfig:
     says, so a surface the grid does not (yet) mark still gets rays and gradients: a grid
     that pruned the foreground recovers at its next refresh instead of never."""
     prune_weight: float = setting(0.0, 0, 1)
-    """Training only: a sample whose weight, estimated from the SDF values the importance
-    sampling already computed, is below this is left out of the final pass (the one with
-    the SDF's derivatives, the colour network and the gradients, most of a step's cost); its
-    opacity counts as zero. 0: every sample is evaluated, as the official code does."""
+    """Training only (renders: ``render_prune_weight``): a sample whose weight, estimated from
+    the SDF values the importance sampling already computed, is below this is left out of the
+    final pass (the one with the SDF's derivatives, the colour network and the gradients,
+    most of a step's cost); its opacity counts as zero. 0: every sample is evaluated, as the
+    official code does."""
     prune_keep: float = setting(0.125, 0, 1, open_lo=True)
     """Chance that a sample below ``prune_weight`` is evaluated anyway (its eikonal and
     curvature terms weighted by 1 / this), so the regularisers still see the empty space and
     a surface the estimate misses still gets gradients."""
+    render_prune_weight: float = setting(0.0, 0, 1)
+    """Renders without jitter (validation, ``render``, ``eval --images``, the viewer) leave
+    out the samples whose estimated weight is below this, none kept by chance. At 1e-5, on a
+    15-minute DTU run's 7 held-out views: 2.0x faster, the same PSNR within 0.002 dB, 0.01 %
+    of the pixels off by more than 0.05. 0: renders evaluate every sample."""
     background_cutoff: float = setting(0.0, 0, 1)
     """The background network is evaluated only for the rays whose transmittance past the
     object is above this; behind the others it counts as black (their colour moves by at most
@@ -317,13 +323,17 @@ def render_rays(
 
     # The final pass over all samples, or (pruned) over the ones that carry weight.
     evaluated, sample_weight = None, None
-    if sampling.prune_weight > 0 and sel_keys is not None and z_sdf is not None:
+    threshold = sampling.render_prune_weight if sel_keys is None else sampling.prune_weight
+    if threshold > 0 and z_sdf is not None:
         # At the sharpness the final pass uses (measured on a 15-minute DTU run: 32 % of the
         # samples evaluated, rendered colour within 0.01, mean 0.0002, of the full pass).
         w_est = _estimated_weights(z, z_sdf, model.inv_s().detach())
-        evaluated, sample_weight = _prune(
-            w_est, valid, sampling.prune_weight, sampling.prune_keep, sel_keys
-        )
+        if sel_keys is None:  # a render: the samples that carry weight, none by chance
+            evaluated = ((w_est >= threshold) & valid).reshape(-1).nonzero()[:, 0]
+        else:
+            evaluated, sample_weight = _prune(
+                w_est, valid, sampling.prune_weight, sampling.prune_keep, sel_keys
+            )
         pts, dirs = pts[evaluated], dirs[evaluated]
         img = None if img is None else img[evaluated]
 

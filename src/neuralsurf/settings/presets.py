@@ -83,12 +83,17 @@ def neuralangelo_fast() -> TrainConfig:
         # 8 importance samples a round, not 16: 44-75 % more steps in the same minutes
         # (2026-12-24: DTU 15 min 8929 against 6178-6500 steps, object 25.23 against
         # 25.01-25.11 dB; fox 15 min 27.90 against 27.34; Spot 10 min Chamfer 0.00096).
+        # Renders leave out the samples below 1e-5: validations, eval and the viewer twice as
+        # fast (DTU's 7 held-out views: 65 against 128 s, PSNR within 0.002 dB). The grid is
+        # refreshed every 64 steps: 7 % faster late DTU steps, the fox 27.84 against 27.90 dB.
         sampling=SamplingConfig(
             coarse=32,
             importance_rounds=2,
             importance=8,
             occupancy_res=64,
+            occupancy_every=64,
             prune_weight=1e-3,
+            render_prune_weight=1e-5,
             background_cutoff=1e-3,
         ),
         schedule=ScheduleConfig(
