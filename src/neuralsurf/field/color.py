@@ -41,7 +41,9 @@ class ColorConfig:
     the scenery loses what the object gains (in view 8 the grey of the base plate bleeds onto
     the white table), with 8-12 % fewer steps. 10 minutes of Spot at 200 px: Chamfer 0.00134
     against 0.00128; 15 minutes of the fox at 270 px: held-out PSNR 27.71 against 27.18 dB
-    (3 views)."""
+    (3 views). Its fine levels alone (6 levels, 128-1024), two DTU runs: object 25.55 and
+    25.50 against 25.23, SSIM 0.835 and 0.840 against 0.814, whole image 25.10 and 23.87
+    against 24.58, in 5918 and 6429 steps against 8929."""
     grid: HashGridConfig = field(default_factory=_color_grid)
     """Settings of that hash grid over the unit sphere's cube (when ``encoding`` is
     ``hashgrid``)."""
