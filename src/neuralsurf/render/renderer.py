@@ -143,13 +143,20 @@ def _estimated_weights(
 
 
 def _prune(
-    w_est: torch.Tensor, valid: torch.Tensor, threshold: float, keep: float, keys: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+    w_est: torch.Tensor,
+    valid: torch.Tensor,
+    threshold: float,
+    keep: float,
+    keys: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Flat indices of the samples the final pass evaluates, and every sample's loss
     weight (R, S): those above ``threshold``, and each of the rest with chance ``keep``
-    (drawn from the rays' keys, so a resumed run draws the same)."""
-    u = keyed_uniform(keys, w_est.shape[1], stream=3).to(w_est)
+    (drawn from the rays' keys, so a resumed run draws the same). Without keys (a render)
+    the samples above ``threshold`` alone, and no loss weights."""
     chosen = (w_est >= threshold) & valid
+    if keys is None:
+        return chosen.reshape(-1).nonzero()[:, 0], None
+    u = keyed_uniform(keys, w_est.shape[1], stream=3).to(w_est)
     lucky = ~chosen & valid & (u < keep)
     weight = chosen.to(w_est) + lucky.to(w_est) / keep
     return (chosen | lucky).reshape(-1).nonzero()[:, 0], weight
@@ -328,12 +335,7 @@ def render_rays(
         # At the sharpness the final pass uses (measured on a 15-minute DTU run: 32 % of the
         # samples evaluated, rendered colour within 0.01, mean 0.0002, of the full pass).
         w_est = _estimated_weights(z, z_sdf, model.inv_s().detach())
-        if sel_keys is None:  # a render: the samples that carry weight, none by chance
-            evaluated = ((w_est >= threshold) & valid).reshape(-1).nonzero()[:, 0]
-        else:
-            evaluated, sample_weight = _prune(
-                w_est, valid, sampling.prune_weight, sampling.prune_keep, sel_keys
-            )
+        evaluated, sample_weight = _prune(w_est, valid, threshold, sampling.prune_keep, sel_keys)
         pts, dirs = pts[evaluated], dirs[evaluated]
         img = None if img is None else img[evaluated]
 
