@@ -88,8 +88,12 @@ def neuralangelo_fast() -> TrainConfig:
         # Renders leave out the samples below 1e-5: validations, eval and the viewer twice as
         # fast (DTU's 7 held-out views: 65 against 128 s, PSNR within 0.002 dB). The grid is
         # refreshed every 64 steps: 7 % faster late DTU steps, the fox 27.84 against 27.90 dB.
+        # 16 coarse samples over the occupied span, not 32: 18-23 % more steps (2026-12-24
+        # evening, DTU 15 min: 13163 and 13761 against 11149 steps; held-out 25.65 and 25.03
+        # against 24.96 dB, object 25.38 and 25.49 against 25.26, SSIM 0.824 and 0.823
+        # against 0.811; fox 27.98 dB; evaluations 30 % faster).
         sampling=SamplingConfig(
-            coarse=32,
+            coarse=16,
             importance_rounds=2,
             importance=8,
             occupancy_res=64,
