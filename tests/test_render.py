@@ -573,3 +573,21 @@ def test_the_distortion_loss_counts_the_scenery_a_ray_shows():
     off = step_loss(out, target, None, ScheduleConfig(), 0.0, counted)[0]
     on = step_loss(out, target, None, ScheduleConfig(distortion_weight=0.5), 0.0, counted)[0]
     torch.testing.assert_close(on - off, 0.5 * out.background_distortion.mean())
+
+
+def test_the_colour_term_is_l1_or_the_weighted_squared_error():
+    """``color_loss=mse`` swaps the L1 colour term for ``color_weight`` times the mean
+    squared error; the logged ``rgb_l1`` stays the L1 either way."""
+    model = sphere_model()
+    o, d = rays()
+    out = render_rays(model, o, d, state(eps=1e-3), SAMPLING, None, perturb=False)
+    target = torch.full((4, 3), 0.3)
+    counted = out.valid
+    l1, l1_parts = step_loss(out, target, None, ScheduleConfig(), 0.0, counted)
+    mse, mse_parts = step_loss(
+        out, target, None, ScheduleConfig(color_loss="mse", color_weight=10.0), 0.0, counted
+    )
+    err = out.rgb - target
+    torch.testing.assert_close(mse - l1, 10.0 * (err**2).mean() - err.abs().mean())
+    torch.testing.assert_close(mse_parts["rgb_l1"], l1_parts["rgb_l1"])
+    assert float(err.abs().mean()) > 0.01

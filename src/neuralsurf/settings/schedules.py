@@ -42,6 +42,12 @@ class ScheduleConfig:
     """``level``: eps = 1 / resolution of the finest active level; ``fixed``: ``eps_fixed``."""
     eps_fixed: float = setting(1e-3, 0, 1, open_lo=True)
     """Finite-difference step when ``eps_mode`` is ``fixed``."""
+    color_loss: Literal["l1", "mse"] = "l1"
+    """The colour term: ``l1``, the mean absolute error (NeuS, the official code), or ``mse``,
+    the mean squared error, what PSNR counts (instant-ngp, nerfacto)."""
+    color_weight: float = setting(1.0, 0, 10000.0, open_lo=True)
+    """Weight of the colour term (with ``mse``, 10 gives a colour error of 0.05 the pull L1
+    gives it, so the eikonal and curvature weights keep their meaning)."""
     eikonal_weight: float = setting(0.1, 0, 10000.0)
     """Weight of the eikonal loss."""
     curvature_weight: float = setting(5e-4, 0, 10000.0)

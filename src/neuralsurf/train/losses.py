@@ -1,4 +1,4 @@
-"""Losses: L1 colour, eikonal, curvature, and the optional distortion and mask losses."""
+"""Losses: colour (L1 or squared), eikonal, curvature, the optional distortion and mask."""
 
 from __future__ import annotations
 
@@ -86,7 +86,8 @@ def step_loss(
     counted: torch.Tensor,
     count: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """A training step's loss and its terms (detached): colour, eikonal, curvature (when the
+    """A training step's loss and its terms (detached): colour (logged as its L1 whatever
+    ``schedule.color_loss``), eikonal, curvature (when the
     render computed the Laplacian), the background's distortion (logged whatever its weight)
     and mask (when ``mask``, the rays' object mask, is given:
     the colour term then counts the rays on the object alone).
@@ -94,12 +95,13 @@ def step_loss(
     :func:`eikonal`."""
     zero = torch.zeros((), device=target.device)
     l_rgb = rgb_l1(out.rgb, target, mask)
+    l_color = l_rgb if schedule.color_loss == "l1" else squared_error(out.rgb, target, mask)
     l_eik = eikonal(out.gradient, counted, count)
     l_curv = zero if out.laplacian is None else curvature(out.laplacian, counted, count)
     l_mask = zero if mask is None else mask_bce(out.opacity, mask)
     bg = out.background_distortion
     l_dist = zero if bg is None else bg.mean()
-    loss = l_rgb + schedule.eikonal_weight * l_eik
+    loss = schedule.color_weight * l_color + schedule.eikonal_weight * l_eik
     if bg is not None and schedule.distortion_weight > 0:
         loss = loss + schedule.distortion_weight * l_dist
     if out.laplacian is not None:
