@@ -27,16 +27,16 @@ from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig, hash_encode
 from neuralsurf.encoding.triton import hash_encode_triton, load_kernels
 
 
-def bytes_per_point(levels: int, features: int, table_log2: int, points: int) -> float:
+def bytes_per_point(levels: int, features: int, table_rows: int, points: int) -> float:
     """Nominal memory traffic of one forward + backward point-evaluation, every access counted
     once as if no cache held it (coarse levels do stay in cache, so a fused kernel can pass
     100% of the peak): per level, forward gathers 8 corner rows and writes the output row,
     backward reads the output gradient and does a read-modify-write of 8 rows of the table
     gradient; both passes read the point; and the table gradient's zero-fill, shared by the
-    batch."""
+    batch (``table_rows``: the rows of all levels)."""
     row = 4 * features
     per_level = 8 * row + row + row + 2 * 8 * row
-    return 2 * 12 + levels * per_level + levels * 2**table_log2 * row / points
+    return 2 * 12 + levels * per_level + table_rows * row / points
 
 
 def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> tuple[float, float]:
@@ -45,7 +45,7 @@ def bench(fn, grid: HashGrid, x: torch.Tensor, repeats: int) -> tuple[float, flo
     grad = torch.randn(x.shape[0], grid.out_dim, device=x.device)
 
     def step():
-        fn(x, grid.table, grid.resolutions, grid.dense, None).backward(grad)
+        fn(x, grid.table, grid.resolutions, grid.dense, grid.offsets, None).backward(grad)
         if x.is_cuda:
             torch.cuda.synchronize()
 
@@ -93,7 +93,7 @@ def main() -> None:
     )
     for t in args.table_log2:
         grid_cpu = HashGrid(HashGridConfig(args.levels, args.features, t, 16, 2048))
-        traffic = bytes_per_point(args.levels, args.features, t, args.points)
+        traffic = bytes_per_point(args.levels, args.features, sum(grid_cpu.rows), args.points)
         ref: dict[str, float] = {}
         for name, fn, device in backends:
             grid = copy.deepcopy(grid_cpu).to(device)

@@ -10,7 +10,7 @@ import torch
 from tiny import tiny_config
 
 from neuralsurf.data.spec import DataSpec
-from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.encoding.hashgrid import HashGridConfig, level_resolutions, level_rows
 from neuralsurf.errors import NeuralsurfError
 from neuralsurf.field.color import ColorConfig, ColorNetwork
 from neuralsurf.run import open_run
@@ -107,7 +107,10 @@ def test_memory_check_names_every_grid_largest_first(monkeypatch):
         ["model.color.encoding=hashgrid", "model.color.grid.log2_table=20"],
     )
     sdf, color = cfg.model.sdf.grid, cfg.model.color.grid
-    need = sum(16 * g.levels * g.features * 2**g.log2_table for g in (sdf, color))
+    # Rows as the packed tables hold them: a dense level's vertices, a hashed level's 2^T.
+    rows = [sum(level_rows(level_resolutions(g), 2**g.log2_table)) for g in (sdf, color)]
+    need = sum(16 * g.features * n for g, n in zip((sdf, color), rows, strict=True))
+    assert need < sum(16 * g.levels * g.features * 2**g.log2_table for g in (sdf, color))
     pages = {"SC_PAGE_SIZE": 4096, "SC_PHYS_PAGES": need // 4096}  # less than 1.25x the need
     monkeypatch.setattr(preflight.os, "sysconf", pages.__getitem__)
     with pytest.raises(NeuralsurfError) as err:

@@ -79,7 +79,7 @@ def test_dense_levels_give_every_vertex_its_own_row(level):
     ijk, x = vertices(res)
     feats = level_features(g(x), level, CFG.features)
     # At a vertex the interpolation weights are one-hot: the row of the dense index.
-    expected = g.table[level][dense_index(ijk, res)]
+    expected = g.level(level)[dense_index(ijk, res)]
     torch.testing.assert_close(feats, expected.detach(), rtol=0, atol=1e-12)
     assert torch.unique(feats.detach(), dim=0).shape[0] == (res + 1) ** 3
 
@@ -97,7 +97,7 @@ def test_hashed_levels_use_the_instant_ngp_hash():
             ((h & np.uint64(0xFFFFFFFF)) % np.uint64(table_size)).astype(np.int64)
         )
         feats = level_features(g(x), level, CFG.features)
-        torch.testing.assert_close(feats, g.table[level][rows].detach(), rtol=0, atol=1e-12)
+        torch.testing.assert_close(feats, g.level(level)[rows].detach(), rtol=0, atol=1e-12)
 
 
 def test_trilinear_interpolation_reproduces_a_linear_table():
@@ -108,7 +108,7 @@ def test_trilinear_interpolation_reproduces_a_linear_table():
         for level in (0, 1):
             res = int(g.resolutions[level])
             ijk, xv = vertices(res)
-            g.table[level, dense_index(ijk, res)] = xv @ a + b
+            g.level(level)[dense_index(ijk, res)] = xv @ a + b
     x = torch.rand(500, 3, dtype=torch.float64)
     x = torch.cat([x, torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.0, 0.5]])])
     out = g(x).detach()
@@ -127,9 +127,10 @@ def test_inactive_levels_have_zero_features_and_zero_table_gradient():
     assert torch.all(out[:, active:] == 0)
     torch.testing.assert_close(out[:, :active], g(x)[:, :active], rtol=0, atol=0)
     out.sum().backward()
+    start = sum(g.rows[:2])  # the inactive levels' rows, end to end after the active ones'
     grad = g.table.grad
-    assert torch.all(grad[2:] == 0)
-    assert grad[0].abs().sum() > 0 and grad[1].abs().sum() > 0
+    assert torch.all(grad[start:] == 0)
+    assert grad[: g.rows[0]].abs().sum() > 0 and grad[g.rows[0] : start].abs().sum() > 0
 
 
 def test_mask_of_ones_equals_no_mask():
@@ -196,7 +197,7 @@ def test_gradgradcheck_small_grid():
     table = g.table.detach().clone().requires_grad_(True)
 
     def f(pts, tab):
-        return hash_encode(pts, tab, g.resolutions, g.dense)
+        return hash_encode(pts, tab, g.resolutions, g.dense, g.offsets)
 
     assert torch.autograd.gradcheck(f, (x, table), eps=1e-6, atol=1e-6)
     assert torch.autograd.gradgradcheck(f, (x, table), eps=1e-6, atol=1e-6)
@@ -213,7 +214,7 @@ def test_points_on_the_upper_faces_stay_in_range(dtype):
     assert torch.isfinite(out).all()
     for level in (0, 1):  # dense: the corner (1,1,1) is the last vertex
         res = int(g.resolutions[level])
-        last = g.table[level, (res + 1) ** 3 - 1]
+        last = g.level(level)[(res + 1) ** 3 - 1]
         torch.testing.assert_close(level_features(out, level, CFG.features)[0], last)
     # Finite-difference taps just outside the cube extrapolate the boundary cell.
     taps = torch.tensor([[1.0 + 1e-3, 0.5, 0.5], [-1e-3, 0.5, 1.0 + 1e-3]], dtype=dtype)

@@ -26,15 +26,17 @@ def test_forward_and_table_gradient_match_the_reference(ext, n_points, features,
     gen = torch.Generator().manual_seed(n_points)
     x = torch.rand(n_points, 3, generator=gen) * 1.04 - 0.02  # a few taps just outside
     mask = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) if masked else None
-    ref = hash_encode(x, grid.table, grid.resolutions, grid.dense, mask)
-    out = hash_encode_cpu(x, grid.table, grid.resolutions, grid.dense, mask)
+    args = (grid.table, grid.resolutions, grid.dense, grid.offsets, mask)
+    ref = hash_encode(x, *args)
+    out = hash_encode_cpu(x, *args)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
     g = torch.randn(ref.shape, generator=gen)
     (g_ref,) = torch.autograd.grad(ref, grid.table, g)
     (g_out,) = torch.autograd.grad(out, grid.table, g)
     torch.testing.assert_close(g_out, g_ref, rtol=1e-5, atol=1e-5)
     if masked:
-        assert torch.all(g_out[3:] == 0) and torch.all(out.reshape(n_points, 6, -1)[:, 3:] == 0)
+        first = sum(grid.rows[:3])  # the inactive levels' rows, the last ones
+        assert torch.all(g_out[first:] == 0) and torch.all(out.reshape(n_points, 6, -1)[:, 3:] == 0)
 
 
 def test_auto_backend_uses_the_reference_when_points_need_gradients(ext):

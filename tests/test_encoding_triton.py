@@ -52,7 +52,7 @@ def test_triton_backend_falls_back_to_the_reference_with_one_warning(monkeypatch
         outs = [grid(x), grid(x)]
     messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     assert len(messages) == 1 and "Triton hash-grid kernel cannot run on cpu" in messages[0]
-    ref = hash_encode(x, grid.table, grid.resolutions, grid.dense)
+    ref = hash_encode(x, grid.table, grid.resolutions, grid.dense, grid.offsets)
     for out in outs:
         torch.testing.assert_close(out, ref, rtol=0, atol=0)
 

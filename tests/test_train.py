@@ -3,8 +3,10 @@ loss goes down, checkpoint/resume is exact, the time budget, run-folder safety, 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -223,6 +225,41 @@ def test_a_resumed_run_uses_the_fused_adamw_whatever_its_checkpoint_says(tmp_pat
     resumed.cfg.schedule.iterations = 3  # the config is the checkpoint's
     resumed.fit(progress=False)
     assert read_log(run)[-1]["step"] == 3
+
+
+def test_a_checkpoint_of_padded_hash_tables_loads_and_resumes(tmp_path):
+    """A checkpoint saved before the hash levels were packed end to end (every level one
+    (T, F) slab, padded past a dense level's rows) opens and resumes: its table and AdamW
+    moments are packed to the same values, and the next step is the one it would have been."""
+    run = tmp_path / "run"
+    Trainer(tiny_config(2), DataSpec(SCENE), run).fit(progress=False)
+    packed = torch.load(run / "checkpoint.pt", weights_only=False)
+    model = Trainer.resume(run).model
+    grid = model.sdf.grid
+    assert grid.dense.any() and sum(grid.rows) < grid.cfg.levels * 2**grid.cfg.log2_table
+    index = [n for n, _ in model.named_parameters()].index("sdf.grid.table")
+
+    def padded(t: torch.Tensor) -> torch.Tensor:
+        out = torch.full((grid.cfg.levels, 2**grid.cfg.log2_table, t.shape[1]), float("nan"))
+        for lvl, n in enumerate(grid.rows):  # padding that nothing may read
+            out[lvl, :n] = t[sum(grid.rows[:lvl]) : sum(grid.rows[: lvl + 1])]
+        return out
+
+    old = copy.deepcopy(packed)
+    old["model"]["sdf.grid.table"] = padded(packed["model"]["sdf.grid.table"])
+    moments = old["optimizer"]["state"][index]
+    for key in ("exp_avg", "exp_avg_sq"):
+        moments[key] = padded(moments[key])
+    torch.save(old, run / "checkpoint.pt")
+    resumed = Trainer.resume(run)
+    torch.testing.assert_close(
+        resumed.model.sdf.grid.table.detach(), packed["model"]["sdf.grid.table"], rtol=0, atol=0
+    )
+    state = resumed.optimizer.state[resumed.model.sdf.grid.table]
+    for key in ("exp_avg", "exp_avg_sq"):
+        want = packed["optimizer"]["state"][index][key]
+        torch.testing.assert_close(state[key], want, rtol=0, atol=0)
+    assert math.isfinite(resumed.train_step()["loss"])
 
 
 def test_a_training_step_waits_for_the_device_once(tmp_path, monkeypatch):

@@ -35,8 +35,8 @@ def grids(features: int):
         "dense": cfg(3, features, 12, 4, 15),
         # up to max_res 2048: corner indices where the uint32 products wrap several times
         "hashed": cfg(3, features, 8, 8, 2048),
-        # a table size that is not a power of two takes the modulo, not the bit mask
-        "npot": (1000, [4, 9, 20, 50]),
+        # a dense level whose (res+1)^3 is the table size exactly, then hashed ones
+        "exact": (4096, [4, 15, 20, 50]),
     }
 
 
@@ -58,7 +58,7 @@ def assert_rows_close(out, ref, rtol: float = 1e-5) -> None:
 def run_case(device, kind, features, n_points, masked) -> None:
     import torch
 
-    from neuralsurf.encoding.hashgrid import hash_encode
+    from neuralsurf.encoding.hashgrid import hash_encode, level_offsets, level_rows
     from neuralsurf.encoding.triton import hash_encode_triton
 
     table_size, res = grids(features)[kind]
@@ -69,7 +69,9 @@ def run_case(device, kind, features, n_points, masked) -> None:
     assert kind != "mixed" or (dense.any() and not dense.all())
     assert kind != "dense" or dense.all()
     assert kind != "hashed" or not dense.any()
-    table = torch.randn(n_levels, table_size, features, generator=gen).to(device)
+    rows = level_rows(res, table_size)
+    offsets = level_offsets(rows).to(device)
+    table = torch.randn(sum(rows), features, generator=gen).to(device)
     x = (torch.rand(n_points, 3, generator=gen) * 1.04 - 0.02).to(device)  # taps just outside
     inactive = list(range(n_levels // 2, n_levels)) if masked else []
     mask = None
@@ -82,7 +84,7 @@ def run_case(device, kind, features, n_points, masked) -> None:
     def run(fn, x_grad: bool, table_grad: bool):
         xs = x.clone().requires_grad_(x_grad)
         ts = table.clone().requires_grad_(table_grad)
-        out = fn(xs, ts, resolutions, dense, mask)
+        out = fn(xs, ts, resolutions, dense, offsets, mask)
         wrt = {n: t for n, t, need in (("points", xs, x_grad), ("table", ts, table_grad)) if need}
         return out, dict(zip(wrt, torch.autograd.grad(out, list(wrt.values()), grad), strict=True))
 
@@ -99,7 +101,8 @@ def run_case(device, kind, features, n_points, masked) -> None:
         if masked:
             assert torch.all(out.reshape(n_points, n_levels, features)[:, inactive] == 0)
             if table_grad:
-                assert torch.all(out_grads["table"][inactive] == 0), "masked levels got a gradient"
+                first = sum(rows[: inactive[0]])  # the inactive levels' rows, the last ones
+                assert torch.all(out_grads["table"][first:] == 0), "masked levels got a gradient"
 
 
 def cases():
@@ -112,7 +115,7 @@ def cases():
     for masked in (False, True):
         yield "dense", 2, 1013, masked
         yield "hashed", 8, 1013, masked
-    yield "npot", 2, 1013, True
+    yield "exact", 2, 1013, True
 
 
 def check_module(device) -> None:
@@ -126,7 +129,8 @@ def check_module(device) -> None:
     x = torch.rand(33, 3, device=device)
     out = grid(x)
     assert type(out.grad_fn).__name__ == "_HashEncodeTritonBackward", out.grad_fn
-    torch.testing.assert_close(out, hash_encode(x, grid.table, grid.resolutions, grid.dense))
+    ref = hash_encode(x, grid.table, grid.resolutions, grid.dense, grid.offsets)
+    torch.testing.assert_close(out, ref)
     if device == "cuda":
         grid.cfg.backend = "auto"
         assert type(grid(x).grad_fn).__name__ == "_HashEncodeTritonBackward"

@@ -4,8 +4,10 @@
 // uint32 hash), for the case where no gradient with respect to the points is needed
 // (numerical SDF gradients): forward, and backward to the table.
 //
-// forward:  out[p, l*F + f] = mask[l] * sum_c w_c(p, l) * table[l, idx_c(p, l), f]
-// backward: grad_table[l, idx_c, f] += mask[l] * w_c * grad_out[p, l*F + f]
+// forward:  out[p, l*F + f] = mask[l] * sum_c w_c(p, l) * table[offsets[l] + idx_c(p, l), f]
+// backward: grad_table[offsets[l] + idx_c, f] += mask[l] * w_c * grad_out[p, l*F + f]
+// The levels lie end to end in the (N, F) table, level l in rows offsets[l]..offsets[l+1]
+// (a power of two of them where it is hashed).
 // The backward pass parallelises over levels, so no two threads write the same row.
 //
 // The table's rows are read (and written) at random, so each level of each point waits for
@@ -67,11 +69,29 @@ inline void corners(const float* x, int64_t res, bool dense, int64_t table_size,
 
 // Per-level settings as contiguous tensors of the types the loops read.
 struct Levels {
-  torch::Tensor res, dense, mask;
-  Levels(const torch::Tensor& r, const torch::Tensor& d, const torch::Tensor& m)
+  torch::Tensor res, dense, offsets, mask;
+  Levels(const torch::Tensor& r, const torch::Tensor& d, const torch::Tensor& o,
+         const torch::Tensor& m, int64_t rows)
       : res(r.to(torch::kInt64).contiguous()),
         dense(d.to(torch::kBool).contiguous()),
-        mask(m.to(torch::kFloat32).contiguous()) {}
+        offsets(o.to(torch::kInt64).contiguous()),
+        mask(m.to(torch::kFloat32).contiguous()) {
+    const int64_t levels = res.size(0);
+    TORCH_CHECK(offsets.size(0) == levels + 1, "offsets must hold one entry per level and one");
+    const int64_t* op = offsets.data_ptr<int64_t>();
+    const bool* dp = dense.data_ptr<bool>();
+    TORCH_CHECK(op[0] == 0 && op[levels] == rows, "the offsets must span the table's rows");
+    for (int64_t l = 0; l < levels; ++l) {
+      const int64_t n = op[l + 1] - op[l];
+      TORCH_CHECK(dp[l] || (n > 0 && (n & (n - 1)) == 0),
+                  "a hashed level's table size must be a power of two");
+    }
+  }
+  // Rows of level l: its hash modulus where it is hashed.
+  int64_t rows(int64_t l) const {
+    const int64_t* op = offsets.data_ptr<int64_t>();
+    return op[l + 1] - op[l];
+  }
 };
 
 // Points per block of the prefetch pipeline, and per parallel chunk of the forward pass.
@@ -107,30 +127,34 @@ inline void visit(const float* xp, int64_t begin, int64_t end, int64_t res, bool
 }  // namespace
 
 torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor resolutions,
-                           torch::Tensor dense, torch::Tensor mask) {
+                           torch::Tensor dense, torch::Tensor offsets, torch::Tensor mask) {
   TORCH_CHECK(x.dtype() == torch::kFloat32 && table.dtype() == torch::kFloat32,
               "hash_forward expects float32");
   x = x.contiguous();
   table = table.contiguous();
-  const int64_t n = x.size(0), levels = table.size(0), tsize = table.size(1),
-                feats = table.size(2);
-  auto out = torch::zeros({n, levels * feats}, x.options());
+  const Levels lv(resolutions, dense, offsets, mask, table.size(0));
+  const int64_t n = x.size(0), levels = lv.res.size(0), feats = table.size(1);
+  // Every entry is written below (an inactive level's as zeros): no zero-fill first.
+  auto out = torch::empty({n, levels * feats}, x.options());
   const float* xp = x.data_ptr<float>();
   const float* tp = table.data_ptr<float>();
   float* op = out.data_ptr<float>();
-  const Levels lv(resolutions, dense, mask);
   const int64_t* rp = lv.res.data_ptr<int64_t>();
   const bool* dp = lv.dense.data_ptr<bool>();
+  const int64_t* offp = lv.offsets.data_ptr<int64_t>();
   const float* mp = lv.mask.data_ptr<float>();
-  TORCH_CHECK((tsize & (tsize - 1)) == 0, "the hash table size must be a power of two");
   const int64_t chunks = (n + kChunk - 1) / kChunk;
 #pragma omp parallel for schedule(static)
   for (int64_t ch = 0; ch < chunks; ++ch) {
     const int64_t q0 = ch * kChunk, q1 = std::min(n, q0 + kChunk);
     for (int64_t l = 0; l < levels; ++l) {
-      if (mp[l] == 0.0f) continue;
-      const float* tl = tp + l * tsize * feats;
-      visit<false>(xp, q0, q1, rp[l], dp[l], tsize, tl, feats, [&](int64_t p, const Corners& c) {
+      if (mp[l] == 0.0f) {
+        for (int64_t p = q0; p < q1; ++p)
+          std::fill_n(op + p * levels * feats + l * feats, feats, 0.0f);
+        continue;
+      }
+      const float* tl = tp + offp[l] * feats;
+      visit<false>(xp, q0, q1, rp[l], dp[l], lv.rows(l), tl, feats, [&](int64_t p, const Corners& c) {
         float* o = op + p * levels * feats + l * feats;
         for (int64_t f = 0; f < feats; ++f) {
           float acc = 0.0f;
@@ -144,25 +168,28 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
 }
 
 torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tensor table_shape_ref,
-                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor mask) {
+                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor offsets,
+                            torch::Tensor mask) {
   grad_out = grad_out.contiguous().to(torch::kFloat32);
   x = x.contiguous();
-  const int64_t n = x.size(0), levels = table_shape_ref.size(0), tsize = table_shape_ref.size(1),
-                feats = table_shape_ref.size(2);
-  auto grad = torch::zeros({levels, tsize, feats}, x.options());
+  const int64_t n_rows = table_shape_ref.size(0), feats = table_shape_ref.size(1);
+  const Levels lv(resolutions, dense, offsets, mask, n_rows);
+  const int64_t n = x.size(0), levels = lv.res.size(0);
+  // Each level's rows are zeroed by the thread that then adds into them.
+  auto grad = torch::empty({n_rows, feats}, x.options());
   const float* xp = x.data_ptr<float>();
   const float* gp = grad_out.data_ptr<float>();
   float* gt = grad.data_ptr<float>();
-  const Levels lv(resolutions, dense, mask);
   const int64_t* rp = lv.res.data_ptr<int64_t>();
   const bool* dp = lv.dense.data_ptr<bool>();
+  const int64_t* offp = lv.offsets.data_ptr<int64_t>();
   const float* mp = lv.mask.data_ptr<float>();
-  TORCH_CHECK((tsize & (tsize - 1)) == 0, "the hash table size must be a power of two");
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < levels; ++l) {
+    float* gl = gt + offp[l] * feats;
+    std::fill_n(gl, lv.rows(l) * feats, 0.0f);
     if (mp[l] == 0.0f) continue;
-    float* gl = gt + l * tsize * feats;
-    visit<true>(xp, 0, n, rp[l], dp[l], tsize, gl, feats, [&](int64_t p, const Corners& c) {
+    visit<true>(xp, 0, n, rp[l], dp[l], lv.rows(l), gl, feats, [&](int64_t p, const Corners& c) {
       const float* g = gp + p * levels * feats + l * feats;
       for (int k = 0; k < 8; ++k) {
         const float wk = c.w[k] * mp[l];

@@ -3,9 +3,10 @@
 #include <torch/extension.h>
 
 torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor resolutions,
-                           torch::Tensor dense, torch::Tensor mask);
+                           torch::Tensor dense, torch::Tensor offsets, torch::Tensor mask);
 torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tensor table_shape_ref,
-                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor mask);
+                            torch::Tensor resolutions, torch::Tensor dense, torch::Tensor offsets,
+                            torch::Tensor mask);
 bool flush_denormals(bool on);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {

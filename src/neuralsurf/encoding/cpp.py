@@ -15,30 +15,31 @@ from neuralsurf.native import load_extension
 
 class _HashEncodeCPU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, table, resolutions, dense, mask):
+    def forward(ctx, x, table, resolutions, dense, offsets, mask):
         ext = load_extension()
-        ctx.save_for_backward(x, resolutions, dense, mask)
+        ctx.save_for_backward(x, resolutions, dense, offsets, mask)
         ctx.table_shape = table.shape
-        return ext.forward(x, table, resolutions, dense, mask)
+        return ext.forward(x, table, resolutions, dense, offsets, mask)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        x, resolutions, dense, mask = ctx.saved_tensors
+        x, resolutions, dense, offsets, mask = ctx.saved_tensors
         ext = load_extension()
         ref = torch.empty(ctx.table_shape, device="meta")
-        grad_table = ext.backward(grad_out, x, ref, resolutions, dense, mask)
-        return None, grad_table, None, None, None
+        grad_table = ext.backward(grad_out, x, ref, resolutions, dense, offsets, mask)
+        return None, grad_table, None, None, None, None
 
 
-def hash_encode_cpu(x, table, resolutions, dense, level_mask=None) -> torch.Tensor:
+def hash_encode_cpu(x, table, resolutions, dense, offsets, level_mask=None) -> torch.Tensor:
     """Same contract as :func:`neuralsurf.encoding.hashgrid.hash_encode`; no gradient to x."""
     if level_mask is None:
-        level_mask = torch.ones(table.shape[0])
+        level_mask = torch.ones(resolutions.shape[0])
     return _HashEncodeCPU.apply(
         x.detach().float().contiguous(),
         table,
         resolutions,
         dense,
+        offsets,
         level_mask.detach().float().cpu(),
     )

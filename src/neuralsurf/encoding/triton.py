@@ -37,9 +37,9 @@ _interpreted = False
 _usable: dict[str, bool] = {}
 
 
-def _launch(kernel, x, table, resolutions, dense, mask, *tensors, **flags) -> None:
+def _launch(kernel, x, table, resolutions, dense, offsets, mask, *tensors, **flags) -> None:
     """Run ``kernel`` over x (P, 3) with the per-level settings; ``tensors`` follow them."""
-    n_levels, table_size, n_feat = table.shape
+    n_levels, n_feat = resolutions.shape[0], table.shape[1]
     dev = x.device
     f_pad = 1 << max(n_feat - 1, 0).bit_length()
     block = (INTERPRETER_ELEMENTS if _interpreted else ELEMENTS) // (8 * f_pad)
@@ -47,24 +47,27 @@ def _launch(kernel, x, table, resolutions, dense, mask, *tensors, **flags) -> No
         x, table,
         resolutions.to(dev, torch.int32).contiguous(),
         dense.to(dev, torch.int32).contiguous(),
+        offsets.to(dev, torch.int64).contiguous(),
         mask.to(dev, torch.float32).contiguous(),
-        *tensors, x.shape[0], n_levels, table_size,
-        F=n_feat, F_PAD=f_pad, BLOCK=block, POW2=(table_size & (table_size - 1)) == 0,
+        *tensors, x.shape[0], n_levels,
+        F=n_feat, F_PAD=f_pad, BLOCK=block,
         **flags,
     )  # fmt: skip
 
 
-def _forward(x, table, resolutions, dense, mask) -> torch.Tensor:
-    out = torch.empty(x.shape[0], table.shape[0] * table.shape[2], device=x.device)
-    _launch(_kernels.forward_kernel, x, table, resolutions, dense, mask, out)
+def _forward(x, table, resolutions, dense, offsets, mask) -> torch.Tensor:
+    out = torch.empty(x.shape[0], resolutions.shape[0] * table.shape[1], device=x.device)
+    _launch(_kernels.forward_kernel, x, table, resolutions, dense, offsets, mask, out)
     return out
 
 
-def _backward(grad_out, x, table, resolutions, dense, mask, table_grad: bool, x_grad: bool):
+def _backward(
+    grad_out, x, table, resolutions, dense, offsets, mask, table_grad: bool, x_grad: bool
+):
     grad_table = torch.zeros_like(table) if table_grad else table
     grad_x = torch.empty_like(x) if x_grad else x
     _launch(
-        _kernels.backward_kernel, x, table, resolutions, dense, mask, grad_out, grad_table,
+        _kernels.backward_kernel, x, table, resolutions, dense, offsets, mask, grad_out, grad_table,
         grad_x, TABLE_GRAD=table_grad, X_GRAD=x_grad,
     )  # fmt: skip
     return (grad_table if table_grad else None), (grad_x if x_grad else None)
@@ -85,10 +88,11 @@ def load_kernels(device: torch.device | str) -> ModuleType | None:
             # Compile (or interpret) once on a tiny input, so a failure shows here and not
             # in the middle of a training step.
             x = torch.full((1, 3), 0.5, device=kind)
-            table = torch.zeros(1, 16, 2, device=kind)
-            res = torch.tensor([2])
+            table = torch.zeros(27, 2, device=kind)
+            res, offsets = torch.tensor([2]), torch.tensor([0, 27])
             dense, mask = torch.tensor([True]), torch.ones(1)
-            _backward(_forward(x, table, res, dense, mask), x, table, res, dense, mask, True, True)
+            out = _forward(x, table, res, dense, offsets, mask)
+            _backward(out, x, table, res, dense, offsets, mask, True, True)
             _usable[kind] = True
         except Exception as exc:  # noqa: BLE001 - any failure means: use the reference
             _usable[kind] = False
@@ -106,32 +110,33 @@ def load_kernels(device: torch.device | str) -> ModuleType | None:
 
 class _HashEncodeTriton(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, table, resolutions, dense, mask):
+    def forward(ctx, x, table, resolutions, dense, offsets, mask):
         # The inputs themselves are saved: under create_graph their graph reaches the backward
         # function below, whose own backward then explains that it does not exist.
-        ctx.save_for_backward(x, table, resolutions, dense, mask)
+        ctx.save_for_backward(x, table, resolutions, dense, offsets, mask)
         xf = x.detach().float().contiguous()
-        return _forward(xf, table.detach().contiguous(), resolutions, dense, mask)
+        return _forward(xf, table.detach().contiguous(), resolutions, dense, offsets, mask)
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, table, resolutions, dense, mask = ctx.saved_tensors
+        x, table, resolutions, dense, offsets, mask = ctx.saved_tensors
         x_grad, table_grad = ctx.needs_input_grad[:2]
         grad_x, grad_table = _HashEncodeTritonGrad.apply(
-            grad_out, x, table, resolutions, dense, mask, x_grad, table_grad
+            grad_out, x, table, resolutions, dense, offsets, mask, x_grad, table_grad
         )
-        return grad_x, grad_table, None, None, None
+        return grad_x, grad_table, None, None, None, None
 
 
 class _HashEncodeTritonGrad(torch.autograd.Function):
     """The backward pass as a function of its own, so differentiating it says why it cannot."""
 
     @staticmethod
-    def forward(ctx, grad_out, x, table, resolutions, dense, mask, x_grad, table_grad):
+    def forward(ctx, grad_out, x, table, resolutions, dense, offsets, mask, x_grad, table_grad):
         xf = x.detach().float().contiguous()
         grad_out = grad_out.detach().float().contiguous()
+        table = table.detach().contiguous()
         grad_table, grad_x = _backward(
-            grad_out, xf, table.detach().contiguous(), resolutions, dense, mask, table_grad, x_grad
+            grad_out, xf, table, resolutions, dense, offsets, mask, table_grad, x_grad
         )
         return (None if grad_x is None else grad_x.to(x.dtype)), grad_table
 
@@ -143,17 +148,18 @@ class _HashEncodeTritonGrad(torch.autograd.Function):
         )
 
 
-def hash_encode_triton(x, table, resolutions, dense, level_mask=None) -> torch.Tensor:
+def hash_encode_triton(x, table, resolutions, dense, offsets, level_mask=None) -> torch.Tensor:
     """Same contract as :func:`neuralsurf.encoding.hashgrid.hash_encode`, on the Triton kernels.
 
-    x: (P, 3); table: (L, T, F) float32; resolutions: (L,); dense: (L,) bool; level_mask: (L,)
-    or None. Returns (P, L * F) float32. Gradients flow to the table and, once, to x. The
-    kernels must be usable on x's device (see :func:`load_kernels`).
+    x: (P, 3); table: (N, F) float32, the levels end to end; resolutions: (L,); dense: (L,)
+    bool; offsets: (L+1,) long; level_mask: (L,) or None. Returns (P, L * F) float32.
+    Gradients flow to the table and, once, to x. The kernels must be usable on x's device (see
+    :func:`load_kernels`).
     """
     if load_kernels(x.device) is None:
         raise RuntimeError(f"neuralsurf: the Triton hash-grid kernel cannot run on {x.device}")
     if table.dtype != torch.float32:
         raise ValueError(f"the triton hash-grid backend needs a float32 table, got {table.dtype}")
     if level_mask is None:
-        level_mask = torch.ones(table.shape[0], device=x.device)
-    return _HashEncodeTriton.apply(x, table, resolutions, dense, level_mask.detach())
+        level_mask = torch.ones(resolutions.shape[0], device=x.device)
+    return _HashEncodeTriton.apply(x, table, resolutions, dense, offsets, level_mask.detach())

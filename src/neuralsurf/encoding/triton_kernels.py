@@ -14,8 +14,9 @@ import triton.language as tl
 
 
 @triton.jit
-def level_corners(x, y, z, res, dense, table_size, POW2: tl.constexpr):
-    """Rows (BLOCK, 8) int32 of the 8 corners of each point's cell in one level's table, and
+def level_corners(x, y, z, res, dense, rows):
+    """Rows (BLOCK, 8) int32 of the 8 corners of each point's cell in one level's table (of
+    ``rows`` rows, a power of two where the level is hashed), and
     the trilinear factors along x, y, z (BLOCK, 8); corner c is offset by bit 0 along x, bit 1
     along y, bit 2 along z. Same arithmetic as the pure-PyTorch reference."""
     c = tl.arange(0, 8)
@@ -38,11 +39,8 @@ def level_corners(x, y, z, res, dense, table_size, POW2: tl.constexpr):
     k = (bz[:, None] + cz).to(tl.uint32)
     stride = (res + 1).to(tl.uint32)
     hashed = i ^ (j * 2654435761) ^ (k * 805459861)
-    lin = tl.where(dense, i + stride * (j + stride * k), hashed)
-    if POW2:
-        idx = (lin & (table_size - 1)).to(tl.int32)
-    else:
-        idx = (lin.to(tl.int64) % table_size).to(tl.int32)
+    lin = tl.where(dense, i + stride * (j + stride * k), hashed & (rows - 1).to(tl.uint32))
+    idx = lin.to(tl.int32)
     wx = tl.where(cx != 0, fx, 1.0 - fx)
     wy = tl.where(cy != 0, fy, 1.0 - fy)
     wz = tl.where(cz != 0, fz, 1.0 - fz)
@@ -52,18 +50,17 @@ def level_corners(x, y, z, res, dense, table_size, POW2: tl.constexpr):
 @triton.jit
 def forward_kernel(
     x_ptr,  # (P, 3) float32
-    table_ptr,  # (L, T, F) float32
+    table_ptr,  # (N, F) float32, the levels end to end
     res_ptr,  # (L,) int32
     dense_ptr,  # (L,) int32
+    offsets_ptr,  # (L+1,) int64: level l's rows are offsets[l]..offsets[l+1]
     mask_ptr,  # (L,) float32
     out_ptr,  # (P, L * F) float32
     n_points,
     n_levels,
-    table_size,
     F: tl.constexpr,
     F_PAD: tl.constexpr,
     BLOCK: tl.constexpr,
-    POW2: tl.constexpr,
 ):
     p = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
     valid = p < n_points
@@ -73,39 +70,39 @@ def forward_kernel(
     f = tl.arange(0, F_PAD)[None, :]
     fmask = valid[:, None] & (f < F)  # (BLOCK, F_PAD)
     out_row = out_ptr + p.to(tl.int64)[:, None] * (n_levels * F) + f
-    level_table = table_ptr  # advanced a level at a time: a 64-bit pointer, no int32 overflow
     for lvl in range(n_levels):
         m = tl.load(mask_ptr + lvl)
         if m != 0.0:
+            start = tl.load(offsets_ptr + lvl)  # int64: no overflow of the row times F
+            level_table = table_ptr + start * F
             res = tl.load(res_ptr + lvl)
             dense = tl.load(dense_ptr + lvl) != 0
-            idx, wx, wy, wz = level_corners(x, y, z, res, dense, table_size, POW2)
+            rows = tl.load(offsets_ptr + lvl + 1) - start
+            idx, wx, wy, wz = level_corners(x, y, z, res, dense, rows)
             corners = level_table + idx[:, :, None] * F + f[:, None, :]
             rows = tl.load(corners, mask=fmask[:, None, :], other=0.0)
             acc = tl.sum(rows * (wx * wy * wz)[:, :, None], axis=1)  # (BLOCK, F_PAD)
             tl.store(out_row + lvl * F, acc * m, mask=fmask)
         else:
             tl.store(out_row + lvl * F, tl.zeros([BLOCK, F_PAD], dtype=tl.float32), mask=fmask)
-        level_table += table_size * F
 
 
 @triton.jit
 def backward_kernel(
     x_ptr,  # (P, 3) float32
-    table_ptr,  # (L, T, F) float32, read for the gradient to the points
+    table_ptr,  # (N, F) float32, the levels end to end; read for the gradient to the points
     res_ptr,  # (L,) int32
     dense_ptr,  # (L,) int32
+    offsets_ptr,  # (L+1,) int64: level l's rows are offsets[l]..offsets[l+1]
     mask_ptr,  # (L,) float32
     grad_out_ptr,  # (P, L * F) float32
-    grad_table_ptr,  # (L, T, F) float32, zero-initialised
+    grad_table_ptr,  # (N, F) float32, zero-initialised
     grad_x_ptr,  # (P, 3) float32
     n_points,
     n_levels,
-    table_size,
     F: tl.constexpr,
     F_PAD: tl.constexpr,
     BLOCK: tl.constexpr,
-    POW2: tl.constexpr,
     TABLE_GRAD: tl.constexpr,
     X_GRAD: tl.constexpr,
 ):
@@ -120,14 +117,16 @@ def backward_kernel(
     gx = tl.zeros([BLOCK], dtype=tl.float32)
     gy = tl.zeros([BLOCK], dtype=tl.float32)
     gz = tl.zeros([BLOCK], dtype=tl.float32)
-    level_table = table_ptr
-    level_grad = grad_table_ptr
     for lvl in range(n_levels):
         m = tl.load(mask_ptr + lvl)
         if m != 0.0:
+            start = tl.load(offsets_ptr + lvl)  # int64: no overflow of the row times F
+            level_table = table_ptr + start * F
+            level_grad = grad_table_ptr + start * F
             res = tl.load(res_ptr + lvl)
             dense = tl.load(dense_ptr + lvl) != 0
-            idx, wx, wy, wz = level_corners(x, y, z, res, dense, table_size, POW2)
+            rows_n = tl.load(offsets_ptr + lvl + 1) - start
+            idx, wx, wy, wz = level_corners(x, y, z, res, dense, rows_n)
             g = tl.load(grad_row + lvl * F, mask=fmask, other=0.0)[:, None, :] * m
             rows = idx[:, :, None] * F + f[:, None, :]  # (BLOCK, 8, F_PAD)
             if TABLE_GRAD:
@@ -146,8 +145,6 @@ def backward_kernel(
                 gx += tl.sum(sx * wy * wz, axis=1)
                 gy += tl.sum(sy * wx * wz, axis=1)
                 gz += tl.sum(sz * wx * wy, axis=1)
-        level_table += table_size * F
-        level_grad += table_size * F
     if X_GRAD:
         tl.store(grad_x_ptr + 3 * p, gx, mask=valid)
         tl.store(grad_x_ptr + 3 * p + 1, gy, mask=valid)

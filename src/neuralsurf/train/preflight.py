@@ -7,7 +7,7 @@ import os
 import torch
 
 from neuralsurf.data.scene import Scene
-from neuralsurf.encoding.hashgrid import HashGridConfig
+from neuralsurf.encoding.hashgrid import HashGridConfig, level_resolutions, level_rows
 from neuralsurf.errors import NeuralsurfError, where
 from neuralsurf.settings.config import TrainConfig
 
@@ -54,11 +54,16 @@ def _hash_grids(cfg: TrainConfig) -> list[tuple[str, HashGridConfig]]:
     return grids
 
 
+def _rows(g: HashGridConfig) -> int:
+    return sum(level_rows(level_resolutions(g), 2**g.log2_table))
+
+
 def check_memory(cfg: TrainConfig, device: torch.device) -> None:
     """Refuse hash tables that cannot fit before allocating them: parameters, gradient and
-    AdamW's two moments, four float32 copies of each (every level holds 2^log2_table rows),
-    for every grid of the run together; the message names each grid, the largest first."""
-    sizes = [(4 * 4 * g.levels * g.features * 2**g.log2_table, n, g) for n, g in _hash_grids(cfg)]
+    AdamW's two moments, four float32 copies of each (a hashed level holds 2^log2_table rows,
+    a dense one its grid's vertices), for every grid of the run together; the message names
+    each grid, the largest first."""
+    sizes = [(4 * 4 * g.features * _rows(g), n, g) for n, g in _hash_grids(cfg)]
     if not sizes:
         return
     need = sum(size for size, _, _ in sizes)

@@ -32,6 +32,7 @@ from neuralsurf.checkpoint import (
 )
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
+from neuralsurf.encoding.hashgrid import pack_optimizer_state
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, RayRenderer
 from neuralsurf.settings.config import TrainConfig
@@ -153,7 +154,8 @@ class Trainer:
     def _load_weights(self, ck: Checkpoint) -> None:
         """Parameters, optimiser state, step and occupancy grid of a checkpoint."""
         load_weights(self.run_dir / CHECKPOINT, self.model, ck.model)
-        load_weights(self.run_dir / CHECKPOINT, self.optimizer, ck.optimizer)
+        optimizer = pack_optimizer_state(self.model, ck.optimizer)
+        load_weights(self.run_dir / CHECKPOINT, self.optimizer, optimizer)
         use_implementation(self.optimizer, self._adam_impl)
         self.step = ck.step
         if self.occupancy is not None and ck.occupancy is not None:
