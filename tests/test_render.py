@@ -587,7 +587,7 @@ def test_the_colour_term_is_l1_or_the_weighted_squared_error():
     mse, mse_parts = step_loss(
         out, target, None, ScheduleConfig(color_loss="mse", color_weight=10.0), 0.0, counted
     )
-    err = out.rgb - target
-    torch.testing.assert_close(mse - l1, 10.0 * (err**2).mean() - err.abs().mean())
+    err = out.rgb.detach() - target
+    torch.testing.assert_close((mse - l1).detach(), 10.0 * (err**2).mean() - err.abs().mean())
     torch.testing.assert_close(mse_parts["rgb_l1"], l1_parts["rgb_l1"])
     assert float(err.abs().mean()) > 0.01
