@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -234,7 +233,9 @@ def test_a_checkpoint_of_padded_hash_tables_loads_and_resumes(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny_config(2), DataSpec(SCENE), run).fit(progress=False)
     packed = torch.load(run / "checkpoint.pt", weights_only=False)
-    model = Trainer.resume(run).model
+    from_packed = Trainer.resume(run)
+    next_loss = float(from_packed.train_step()["loss"])  # the step a resume takes
+    model = from_packed.model
     grid = model.sdf.grid
     assert grid.dense.any() and sum(grid.rows) < grid.cfg.levels * 2**grid.cfg.log2_table
     index = [n for n, _ in model.named_parameters()].index("sdf.grid.table")
@@ -259,7 +260,7 @@ def test_a_checkpoint_of_padded_hash_tables_loads_and_resumes(tmp_path):
     for key in ("exp_avg", "exp_avg_sq"):
         want = packed["optimizer"]["state"][index][key]
         torch.testing.assert_close(state[key], want, rtol=0, atol=0)
-    assert math.isfinite(resumed.train_step()["loss"])
+    assert float(resumed.train_step()["loss"]) == next_loss
 
 
 def test_a_training_step_waits_for_the_device_once(tmp_path, monkeypatch):

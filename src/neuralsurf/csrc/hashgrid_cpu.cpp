@@ -154,7 +154,8 @@ torch::Tensor hash_forward(torch::Tensor x, torch::Tensor table, torch::Tensor r
         continue;
       }
       const float* tl = tp + offp[l] * feats;
-      visit<false>(xp, q0, q1, rp[l], dp[l], lv.rows(l), tl, feats, [&](int64_t p, const Corners& c) {
+      const int64_t rows = lv.rows(l);
+      visit<false>(xp, q0, q1, rp[l], dp[l], rows, tl, feats, [&](int64_t p, const Corners& c) {
         float* o = op + p * levels * feats + l * feats;
         for (int64_t f = 0; f < feats; ++f) {
           float acc = 0.0f;
@@ -187,9 +188,10 @@ torch::Tensor hash_backward(torch::Tensor grad_out, torch::Tensor x, torch::Tens
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < levels; ++l) {
     float* gl = gt + offp[l] * feats;
-    std::fill_n(gl, lv.rows(l) * feats, 0.0f);
+    const int64_t rows = lv.rows(l);
+    std::fill_n(gl, rows * feats, 0.0f);
     if (mp[l] == 0.0f) continue;
-    visit<true>(xp, 0, n, rp[l], dp[l], lv.rows(l), gl, feats, [&](int64_t p, const Corners& c) {
+    visit<true>(xp, 0, n, rp[l], dp[l], rows, gl, feats, [&](int64_t p, const Corners& c) {
       const float* g = gp + p * levels * feats + l * feats;
       for (int k = 0; k < 8; ++k) {
         const float wk = c.w[k] * mp[l];

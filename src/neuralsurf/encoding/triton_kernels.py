@@ -14,9 +14,9 @@ import triton.language as tl
 
 
 @triton.jit
-def level_corners(x, y, z, res, dense, rows):
+def level_corners(x, y, z, res, dense, n_rows):
     """Rows (BLOCK, 8) int32 of the 8 corners of each point's cell in one level's table (of
-    ``rows`` rows, a power of two where the level is hashed), and
+    ``n_rows`` rows, a power of two where the level is hashed), and
     the trilinear factors along x, y, z (BLOCK, 8); corner c is offset by bit 0 along x, bit 1
     along y, bit 2 along z. Same arithmetic as the pure-PyTorch reference."""
     c = tl.arange(0, 8)
@@ -39,7 +39,7 @@ def level_corners(x, y, z, res, dense, rows):
     k = (bz[:, None] + cz).to(tl.uint32)
     stride = (res + 1).to(tl.uint32)
     hashed = i ^ (j * 2654435761) ^ (k * 805459861)
-    lin = tl.where(dense, i + stride * (j + stride * k), hashed & (rows - 1).to(tl.uint32))
+    lin = tl.where(dense, i + stride * (j + stride * k), hashed & (n_rows - 1).to(tl.uint32))
     idx = lin.to(tl.int32)
     wx = tl.where(cx != 0, fx, 1.0 - fx)
     wy = tl.where(cy != 0, fy, 1.0 - fy)
@@ -77,8 +77,8 @@ def forward_kernel(
             level_table = table_ptr + start * F
             res = tl.load(res_ptr + lvl)
             dense = tl.load(dense_ptr + lvl) != 0
-            rows = tl.load(offsets_ptr + lvl + 1) - start
-            idx, wx, wy, wz = level_corners(x, y, z, res, dense, rows)
+            n_rows = tl.load(offsets_ptr + lvl + 1) - start
+            idx, wx, wy, wz = level_corners(x, y, z, res, dense, n_rows)
             corners = level_table + idx[:, :, None] * F + f[:, None, :]
             rows = tl.load(corners, mask=fmask[:, None, :], other=0.0)
             acc = tl.sum(rows * (wx * wy * wz)[:, :, None], axis=1)  # (BLOCK, F_PAD)
@@ -125,8 +125,8 @@ def backward_kernel(
             level_grad = grad_table_ptr + start * F
             res = tl.load(res_ptr + lvl)
             dense = tl.load(dense_ptr + lvl) != 0
-            rows_n = tl.load(offsets_ptr + lvl + 1) - start
-            idx, wx, wy, wz = level_corners(x, y, z, res, dense, rows_n)
+            n_rows = tl.load(offsets_ptr + lvl + 1) - start
+            idx, wx, wy, wz = level_corners(x, y, z, res, dense, n_rows)
             g = tl.load(grad_row + lvl * F, mask=fmask, other=0.0)[:, None, :] * m
             rows = idx[:, :, None] * F + f[:, None, :]  # (BLOCK, 8, F_PAD)
             if TABLE_GRAD:
