@@ -95,9 +95,10 @@ def image_scores(
             img = r.render(scene.K[i], scene.c2w[i], scene.width, scene.height, dist, occ, chunks)
         pred, gt, opacity = img.rgb.numpy(), scene.image(i).numpy(), img.opacity.numpy()
         scores.append((psnr(pred, gt), ssim_or_none(pred, gt)))
-        if (inside := psnr_inside(pred, gt, scene.mask(i))) is not None:  # DTU's object alone
+        mask = scene.mask(i)
+        if (inside := psnr_inside(pred, gt, mask)) is not None:  # DTU's object alone
             on_object.append(inside)
-            splits.append(error_split(pred, gt, scene.mask(i).numpy(), opacity))
+            splits.append(error_split(pred, gt, mask.numpy(), opacity))
         if renders is not None:
             renders.mkdir(parents=True, exist_ok=True)
             save_render(renders / f"{checkpoint.stem}_{split}_{i:03d}.png", pred, gt, opacity)
