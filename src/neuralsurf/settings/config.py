@@ -41,6 +41,11 @@ class TrainConfig:
     """How a step's pixels are drawn from the training images: ``uniform`` over all of them,
     or ``error``: ``error_uniform_share`` of them uniformly and the rest in proportion to the
     colour error last seen in their tile of ``error_tile`` pixels (``train/pixels.py``)."""
+    pixel_jitter: bool = False
+    """Each training ray goes through a random point of its pixel instead of the pixel's
+    centre (instant-ngp). A pixel's colour is the mean over its area; rays through the centres
+    alone fit each training view's lattice of points and leave the texture between them, which
+    other views see, to chance."""
     error_tile: int = setting(8, 1, 4096)
     """Tile size in pixels of the error map of ``pixel_sampling=error``."""
     error_uniform_share: float = setting(0.5, 0, 1)
