@@ -1,4 +1,5 @@
-"""The error map of ``pixel_sampling=error``: pixels in bounds, drawn where the error is."""
+"""Which pixels a step draws (the error map of ``pixel_sampling=error``: in bounds, where the
+error is) and where in each pixel its ray goes (``pixel_jitter``)."""
 
 from __future__ import annotations
 
@@ -109,3 +110,29 @@ def test_the_slices_of_three_processes_make_the_draw_of_one():
         for i, whole in enumerate((idx, pixels, keys)):
             assert torch.equal(torch.cat([p[i] for p in parts]), whole)
         assert all(torch.equal(a, b) for p in parts for a, b in zip(p[3], drawn, strict=True))
+
+
+def test_jittered_rays_land_anywhere_inside_their_own_pixel_and_nowhere_else():
+    from neuralsurf.data.cameras import camera_rays, project
+    from neuralsurf.train.pixels import ray_points
+
+    n = 4000
+    pixels = torch.stack([torch.randint(0, 40, (n,)), torch.randint(0, 30, (n,))], -1)
+    keys = torch.arange(n, dtype=torch.int64) + 123 * n
+    assert ray_points(pixels, keys, jitter=False) is pixels  # centres: integer pixels, +0.5
+
+    points = ray_points(pixels, keys, jitter=True)
+    assert torch.equal(points, ray_points(pixels, keys, jitter=True))  # a function of the key
+    offset = points - pixels
+    assert offset.min() >= 0 and offset.max() < 1
+    # The whole pixel is covered, not only its centre: each quarter gets about a quarter.
+    quarter = (offset[:, 0] >= 0.5).long() * 2 + (offset[:, 1] >= 0.5).long()
+    assert torch.bincount(quarter, minlength=4).min() > 0.2 * n
+
+    # The rays go where the points say: projected back, each lands at its point of its pixel.
+    K = torch.tensor([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    c2w = torch.eye(4, dtype=torch.float64)
+    o, d = camera_rays(K, c2w, points.double())
+    uv, _ = project(o + 3.0 * d, K, c2w)
+    assert torch.allclose(uv, points.double(), atol=1e-9)
+    assert torch.equal(uv.floor().long(), pixels)

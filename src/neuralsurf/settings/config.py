@@ -45,7 +45,9 @@ class TrainConfig:
     """Each training ray goes through a random point of its pixel instead of the pixel's
     centre (instant-ngp). A pixel's colour is the mean over its area; rays through the centres
     alone fit each training view's lattice of points and leave the texture between them, which
-    other views see, to chance."""
+    other views see, to chance. 15 minutes of DTU scan 24 at 400 px (2026-12-25, once): 13953
+    steps, held-out 24.18 dB, object 24.96, beside the default's 14407 steps, 24.54 and 25.20:
+    not the default."""
     error_tile: int = setting(8, 1, 4096)
     """Tile size in pixels of the error map of ``pixel_sampling=error``."""
     error_uniform_share: float = setting(0.5, 0, 1)

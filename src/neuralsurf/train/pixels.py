@@ -16,6 +16,7 @@ import math
 import torch
 
 from neuralsurf.data.scene import Scene
+from neuralsurf.render.jitter import keyed_uniform
 from neuralsurf.settings.config import TrainConfig
 
 
@@ -27,6 +28,15 @@ def uniform_pixels(
     cols = torch.randint(0, width, (n,), generator=generator)
     rows = torch.randint(0, height, (n,), generator=generator)
     return idx, cols, rows
+
+
+def ray_points(pixels: torch.Tensor, keys: torch.Tensor, jitter: bool) -> torch.Tensor:
+    """Where in each drawn pixel (r, 2) (col, row) its ray goes: the centre (the integer
+    pixels as they are), or with ``jitter`` a point drawn uniformly over the pixel's area,
+    a function of the ray's jitter key alone (the same however many processes share a step)."""
+    if not jitter:
+        return pixels
+    return pixels.double() + keyed_uniform(keys, 2, stream=4).double().to(pixels.device)
 
 
 class PixelSampler:

@@ -33,7 +33,6 @@ from neuralsurf.checkpoint import (
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.encoding.hashgrid import pack_optimizer_state
-from neuralsurf.render.jitter import keyed_uniform
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, RayRenderer
 from neuralsurf.settings.config import TrainConfig
@@ -47,7 +46,7 @@ from neuralsurf.settings.schedules import growth_of, step_values
 from neuralsurf.train import losses
 from neuralsurf.train.faults import FaultPolicy, non_finite
 from neuralsurf.train.optimizer import adamw_implementation, make_adamw, use_implementation
-from neuralsurf.train.pixels import PixelSampler
+from neuralsurf.train.pixels import PixelSampler, ray_points
 from neuralsurf.train.preflight import check_fits, check_memory, check_processes
 from neuralsurf.train.run_folder import RunFolder, StepLog
 from neuralsurf.train.stopping import Stopping
@@ -193,10 +192,7 @@ class Trainer:
         ):
             occupancy.update(lambda x: self.model.sdf.sdf(x, state.level_mask))
         idx, pixels, keys, drawn = self.pixels.draw(self.step, self.generator)
-        where = pixels
-        if cfg.pixel_jitter:  # keyed: the same point in the pixel however many processes
-            where = pixels.to(torch.float32) + keyed_uniform(keys, 2, stream=4)
-        rays_o, rays_d = self.scene.rays(idx, where)
+        rays_o, rays_d = self.scene.rays(idx, ray_points(pixels, keys, cfg.pixel_jitter))
         rays_o, rays_d = rays_o.to(self.device), rays_d.to(self.device)
         idx_d, cols_d, rows_d = idx.to(self.device), *pixels.to(self.device).unbind(-1)
         target = self.images[idx_d, rows_d, cols_d]
