@@ -73,7 +73,19 @@ def neuralangelo_fast() -> TrainConfig:
                 layers=1,
                 feature_dim=64,
             ),
-            color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
+            # The colour network reads a hash grid of its own, 6 levels from 128 to 1024: the
+            # SDF's 512 cells across the sphere hold the shape, not texture of a pixel's size.
+            # 15 min of DTU scan 24 at 400 px (2026-12-25, side by side): 11000 and 11138 steps,
+            # held-out 25.41 and 25.81 dB, object 26.19 and 26.06, SSIM 0.858 and 0.860 against
+            # 14407 steps, 24.54, object 25.20, SSIM 0.817; the object better in all 7 views.
+            color=ColorConfig(
+                hidden=64,
+                layers=2,
+                sh_degree=3,
+                appearance_dim=0,
+                encoding="hashgrid",
+                grid=HashGridConfig(levels=6, features=2, log2_table=19, min_res=128, max_res=1024),
+            ),
             # 15 min of DTU scan 24 at 400 px, all 7 held-out views: 25.15 and 25.00 dB with 32
             # samples and 10 frequencies (two runs), 24.36 with 16 and 6, 24.28 with 64 and 10:
             # before, the scenery beyond the sphere (the table's far edge) held 37-59 % of the
