@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import torch
 
+from neuralsurf.data.cameras import camera_rays, project
 from neuralsurf.settings.config import TrainConfig
-from neuralsurf.train.pixels import ErrorMap, PixelSampler
+from neuralsurf.train.pixels import ErrorMap, PixelSampler, ray_points
 
 
 def test_draws_stay_inside_images_whose_size_is_not_a_multiple_of_the_tile():
@@ -113,9 +114,6 @@ def test_the_slices_of_three_processes_make_the_draw_of_one():
 
 
 def test_jittered_rays_land_anywhere_inside_their_own_pixel_and_nowhere_else():
-    from neuralsurf.data.cameras import camera_rays, project
-    from neuralsurf.train.pixels import ray_points
-
     n = 4000
     pixels = torch.stack([torch.randint(0, 40, (n,)), torch.randint(0, 30, (n,))], -1)
     keys = torch.arange(n, dtype=torch.int64) + 123 * n
@@ -132,7 +130,7 @@ def test_jittered_rays_land_anywhere_inside_their_own_pixel_and_nowhere_else():
     # The rays go where the points say: projected back, each lands at its point of its pixel.
     K = torch.tensor([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     c2w = torch.eye(4, dtype=torch.float64)
-    o, d = camera_rays(K, c2w, points.double())
+    o, d = camera_rays(K, c2w, points)
     uv, _ = project(o + 3.0 * d, K, c2w)
-    assert torch.allclose(uv, points.double(), atol=1e-9)
+    assert torch.allclose(uv, points, atol=1e-9)
     assert torch.equal(uv.floor().long(), pixels)

@@ -79,8 +79,9 @@ def neuralangelo_fast() -> TrainConfig:
             # 11000 and 11138 steps, held-out 25.41 and 25.81 dB, object 26.19 and 26.06, SSIM
             # 0.858 and 0.860 against 14407 steps, 24.54, object 25.20, SSIM 0.817; the fox 15 min
             # 28.24 dB, Spot 10 min 0.00094. But the demo's torus (64 px) closes its hole with a
-            # white disc the grid paints: Chamfer 0.02148 against 0.0033. Its levels are 8-16
-            # times finer than the demo's pixels.
+            # white disc the grid paints: Chamfer 0.02148 against 0.0033. Its levels are 1.4 to 11
+            # times finer than the demo's pixels at the front of the sphere; its 128 level alone
+            # scores 0.00331.
             color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
             # 15 min of DTU scan 24 at 400 px, all 7 held-out views: 25.15 and 25.00 dB with 32
             # samples and 10 frequencies (two runs), 24.36 with 16 and 6, 24.28 with 64 and 10:
