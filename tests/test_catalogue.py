@@ -436,6 +436,7 @@ CASES: dict[str, Case] = {
             TINY_SCENE,
             *("--set", "model.color.encoding=hashgrid", "--set", "model.color.grid.levels=32"),
             *("--set", "model.color.grid.log2_table=24", "--set", "model.color.grid.features=16"),
+            *("--set", "model.color.grid_cap=0"),  # every level, whatever the scene's pixels
         ),
         ("model.color.grid", "GiB"),
     ),

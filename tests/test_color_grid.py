@@ -4,6 +4,8 @@ it learns, and a run that uses it end to end (training, resume, mesh colours).""
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 
 import pytest
 import torch
@@ -12,7 +14,8 @@ from tiny import tiny_config
 from neuralsurf.data.spec import DataSpec
 from neuralsurf.encoding.hashgrid import HashGridConfig, level_resolutions, level_rows
 from neuralsurf.errors import NeuralsurfError
-from neuralsurf.field.color import ColorConfig, ColorNetwork
+from neuralsurf.field.color import ColorConfig, ColorNetwork, cap_grid
+from neuralsurf.report import LOG, log_rows, write_report
 from neuralsurf.run import open_run
 from neuralsurf.settings.config import TrainConfig, apply_overrides
 from neuralsurf.settings.presets import preset
@@ -121,3 +124,76 @@ def test_memory_check_names_every_grid_largest_first(monkeypatch):
     assert "lower log2_table" in msg
     pages["SC_PHYS_PAGES"] = 2 * need // 4096  # fits
     preflight.check_memory(cfg, torch.device("cpu"))
+
+
+def test_the_pixel_footprint_is_twice_the_focal_length_over_the_gap_to_the_sphere():
+    """A cell of a ``2 f / (d - 1)`` grid over the cube is one pixel wide at the sphere's front,
+    from the median camera; cameras inside the sphere can come as close as they like."""
+    for size, fov, distance in [(64, 45.0, 2.7), (24, 60.0, 4.0)]:
+        scene = DataSpec(f"synthetic:sphere?views=8&size={size}&fov={fov}&distance={distance}")
+        scene = scene.load("train", 1)
+        focal = 0.5 * size / math.tan(math.radians(fov) / 2)
+        assert scene.pixel_footprint() == pytest.approx(2 * focal / (distance - 1), rel=1e-6)
+    inside = scene.c2w.clone()
+    inside[:, :3, 3] *= 0.2  # every camera at 0.8 of the radius
+    assert math.isinf(dataclasses.replace(scene, c2w=inside).pixel_footprint())
+
+
+PRESET_GRID = preset("neuralangelo-fast").model.color
+
+
+@pytest.mark.parametrize(
+    "footprint, levels",
+    [  # DTU at 400 px, the fox at 270 px, Spot at 200 px, the demo at 64 px
+        (755.0, [128, 194, 294, 445, 675, 1024]),
+        (1571.0, [128, 194, 294, 445, 675, 1024]),
+        (286.0, [128, 194, 294, 446]),
+        (91.0, [128]),
+    ],
+)
+def test_the_cap_keeps_the_levels_no_finer_than_twice_the_footprint(footprint, levels):
+    capped, note = cap_grid(PRESET_GRID, footprint)
+    assert capped.encoding == "hashgrid" and level_resolutions(capped.grid) == levels
+    assert (note is None) == (capped == PRESET_GRID)
+    if note is not None:
+        assert f"{len(levels)} of its 6 levels kept" in note and "model.color.grid_cap" in note
+    assert cap_grid(capped, footprint) == (capped, None)  # a capped grid stays as it is
+
+
+def test_pixels_coarser_than_every_level_leave_no_grid_and_a_zero_cap_keeps_them_all():
+    capped, note = cap_grid(PRESET_GRID, 60.0)  # 2 x 60 < 128, the coarsest level
+    assert capped.encoding == "none" and "reads no grid" in note
+    uncapped = dataclasses.replace(PRESET_GRID, grid_cap=0.0)
+    assert cap_grid(uncapped, 60.0) == (uncapped, None)
+    official = preset("neuralangelo").model.color
+    assert cap_grid(official, 60.0) == (official, None)  # no grid, nothing to cap
+
+
+def test_a_run_caps_its_colour_grid_from_its_cameras_and_keeps_it(tmp_path):
+    """The cap is chosen once, from the training cameras, and is part of the run: its config,
+    its log and report, a resume and ``open_run`` all build the same model."""
+    extra = ["model.color.grid.levels=4", "model.color.grid.min_res=8"]
+    cfg = tiny_config(3, *extra, "model.color.grid.max_res=512")  # levels 8, 32, 128, 512
+    scene = DataSpec(SCENE)  # 24 px at 2.7 radii: a footprint of 34, a cap of 68
+    trainer = Trainer(cfg, scene, tmp_path / "run")
+    assert cfg.model.color.grid.levels == 4  # the caller's settings are left alone
+    grid = trainer.cfg.model.color.grid
+    assert level_resolutions(grid) == [8, 32] and trainer.model.color.grid.cfg == grid
+    trainer.fit(progress=False)
+    assert (
+        json.loads((tmp_path / "run/config.json").read_text())["model"]["color"]["grid"]["levels"]
+        == 2
+    )
+    notes = [r["note"] for r in log_rows(tmp_path / "run" / LOG) if "note" in r]
+    assert len(notes) == 1 and "2 of its 4 levels kept, 8-32 of 8-512" in notes[0]
+    assert notes[0] in write_report(tmp_path / "run").read_text()
+
+    resumed = Trainer.resume(tmp_path / "run")
+    assert resumed.cfg.model.color == trainer.cfg.model.color and not resumed.notes
+    resumed.cfg.schedule.iterations = 5
+    resumed.fit(progress=False)
+    notes = [r for r in log_rows(tmp_path / "run" / LOG) if "note" in r]
+    assert len(notes) == 1  # said once, when the run started
+    run = open_run(tmp_path / "run")
+    assert level_resolutions(run.model.color.grid.cfg) == [8, 32]
+    torch.testing.assert_close(run.model.color.grid.table, resumed.model.color.grid.table.cpu())

@@ -128,6 +128,7 @@ def write_report(run_dir: Path) -> Path:
             f"- final batch loss {last['loss']:.4f}, PSNR {last.get('psnr', float('nan')):.2f} "
             f"dB, sharpness inv_s {last.get('inv_s', float('nan')):.0f}",
         ]
+    lines += [f"- {r['note']}" for r in rows if "note" in r]
     lines += [f"- **warning**: {r['warning']}" for r in rows if "warning" in r]
     if val:
         lines.append(f"- held-out view PSNR {val[-1]['val_psnr']:.2f} dB at step {val[-1]['step']}")

@@ -115,6 +115,17 @@ class Scene:
         dist = None if self.distortion is None else self.distortion[idx]
         return camera_rays(self.K[idx], self.c2w[idx], pixels, dist)
 
+    def pixel_footprint(self) -> float:
+        """The resolution of a grid over the unit sphere's cube [-1, 1]^3 whose cells are one
+        pixel wide at the front of the sphere: 2 f / (d - 1), with f the focal length in pixels
+        and d the camera's distance from the centre, the median over the cameras (infinite
+        where the camera is inside the sphere: it can come as close to the surface as it likes).
+        """
+        f = 0.5 * (self.K[:, 0, 0] + self.K[:, 1, 1]).double()
+        d = self.c2w[:, :3, 3].double().norm(dim=-1)
+        inside = torch.full_like(f, float("inf"))
+        return float(torch.where(d > 1, 2 * f / (d - 1).clamp_min(1e-12), inside).median())
+
     def world_to_normalized(self, points: torch.Tensor) -> torch.Tensor:
         """Map world points (P, 3) into the normalised frame."""
         inv = torch.linalg.inv(self.to_world.double())

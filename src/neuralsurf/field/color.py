@@ -6,14 +6,19 @@ surface's texture need not be held by the SDF's features, which also shape the g
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import torch
 from torch import nn
 
 from neuralsurf.bounds import setting
-from neuralsurf.encoding.hashgrid import HashGrid, HashGridConfig
+from neuralsurf.encoding.hashgrid import (
+    HashGrid,
+    HashGridConfig,
+    growth_factor,
+    level_resolutions,
+)
 
 
 def _color_grid() -> HashGridConfig:
@@ -49,6 +54,14 @@ class ColorConfig:
     grid: HashGridConfig = field(default_factory=_color_grid)
     """Settings of that hash grid over the unit sphere's cube (when ``encoding`` is
     ``hashgrid``)."""
+    grid_cap: float = setting(2.0, 0, 1e6)
+    """With ``hashgrid``: the grid keeps only its levels no finer than this many times the
+    training pixels at the front of the unit sphere (:meth:`neuralsurf.data.scene.Scene.
+    pixel_footprint`), and no grid where none is that coarse; chosen when the run starts and kept
+    in its ``config.json`` (the reason in ``log.jsonl`` and the report). Levels finer than the
+    pixels fill what they see through: the demo's torus (64 px, footprint 91) closes its hole
+    with all of 128-1024 (Chamfer 0.0215) and not with the 128 level alone (0.00331). 0: every
+    level, whatever the pixels."""
     appearance_dim: int = setting(0, 0, 1024)
     """Size of the per-image appearance embedding (official: 8 where lighting varies; 0 = off)."""
     precision: Literal["fp32", "bf16"] = "fp32"
@@ -57,6 +70,39 @@ class ColorConfig:
     67.7 dB PSNR from fp32 (8-bit images quantise at 59 dB). The SDF network has no such
     setting: bf16 there turns the numerical normals by 2.1 degrees (median; 4.8 at p95) and the
     curvature Laplacian by 13x its median magnitude."""
+
+
+def cap_grid(cfg: ColorConfig, footprint: float) -> tuple[ColorConfig, str | None]:
+    """``cfg`` without its grid's levels finer than ``grid_cap`` times ``footprint`` (the
+    others at the same growth from ``min_res``, so within a rounding where they were), and what
+    was dropped and why, in words (None: nothing)."""
+    if cfg.encoding != "hashgrid" or cfg.grid_cap <= 0:
+        return cfg, None
+    limit = cfg.grid_cap * footprint
+    res = level_resolutions(cfg.grid)
+    kept = [r for r in res if r <= limit]
+    if len(kept) == len(res):
+        return cfg, None
+    why = (
+        f"a training pixel spans a cell of a {footprint:.0f}^3 grid at the front of the bounding "
+        f"sphere, so the colour grid's levels stop at {cfg.grid_cap:g} x {footprint:.0f} = "
+        f"{limit:.0f} (model.color.grid_cap): "
+    )
+    if not kept:
+        return replace(cfg, encoding="none"), why + (
+            f"none of its {res[0]}-{res[-1]} is that coarse, so the colour network reads no grid"
+        )
+    # The same growth: the finest kept level before its rounding, never past the limit.
+    finest = cfg.grid.min_res * growth_factor(cfg.grid) ** (len(kept) - 1)
+    grid = replace(
+        cfg.grid, levels=len(kept), max_res=max(kept[-1], min(round(finest), int(limit)))
+    )
+    now = level_resolutions(grid)
+    return replace(cfg, grid=grid), why + (
+        f"{len(now)} of its {len(res)} levels kept, "
+        + (f"{now[0]}-{now[-1]}" if len(now) > 1 else f"{now[0]}")
+        + f" of {res[0]}-{res[-1]}"
+    )
 
 
 def spherical_harmonics(d: torch.Tensor, degree: int) -> torch.Tensor:

@@ -73,16 +73,23 @@ def neuralangelo_fast() -> TrainConfig:
                 layers=1,
                 feature_dim=64,
             ),
-            # Not the default: the colour network reading a hash grid of its own, 6 levels from
-            # 128 to 1024 (``model.color.encoding=hashgrid``, ``grid.levels=6``,
-            # ``grid.min_res=128``). 15 min of DTU scan 24 at 400 px (2026-12-25, side by side):
-            # 11000 and 11138 steps, held-out 25.41 and 25.81 dB, object 26.19 and 26.06, SSIM
-            # 0.858 and 0.860 against 14407 steps, 24.54, object 25.20, SSIM 0.817; the fox 15 min
-            # 28.24 dB, Spot 10 min 0.00094. But the demo's torus (64 px) closes its hole with a
-            # white disc the grid paints: Chamfer 0.02148 against 0.0033. Its levels are 1.4 to 11
-            # times finer than the demo's pixels at the front of the sphere; its 128 level alone
-            # scores 0.00331.
-            color=ColorConfig(hidden=64, layers=2, sh_degree=3, appearance_dim=0),
+            # The colour network reads a hash grid of its own, 6 levels from 128 to 1024, capped
+            # at twice the training pixels' footprint (``grid_cap``). 15 min of DTU scan 24 at
+            # 400 px (2026-12-25, side by side, all 6 levels kept): 11000 and 11138 steps,
+            # held-out 25.41 and 25.81 dB, object 26.19 and 26.06, SSIM 0.858 and 0.860 against
+            # 14407 steps, 24.54, object 25.20, SSIM 0.817 without; the fox 15 min 28.24 dB
+            # (all 6 kept); Spot 10 min, its 4 levels to 446: Chamfer 0.00096. Without the cap
+            # the demo's torus (64 px) closed its hole with a disc the grid painted: Chamfer
+            # 0.02148 against 0.0033; with its 128 level alone (the cap's choice) 0.00331.
+            color=ColorConfig(
+                hidden=64,
+                layers=2,
+                sh_degree=3,
+                appearance_dim=0,
+                encoding="hashgrid",
+                grid=HashGridConfig(levels=6, features=2, log2_table=19, min_res=128, max_res=1024),
+                grid_cap=2.0,
+            ),
             # 15 min of DTU scan 24 at 400 px, all 7 held-out views: 25.15 and 25.00 dB with 32
             # samples and 10 frequencies (two runs), 24.36 with 16 and 6, 24.28 with 64 and 10:
             # before, the scenery beyond the sphere (the table's far edge) held 37-59 % of the

@@ -85,6 +85,12 @@ class RunFolder:
         if self.main:
             tqdm.write(f"warning: {text}", file=sys.stderr)
 
+    def note(self, row: dict, text: str) -> None:
+        """A choice the run made: its row of ``log.jsonl`` and, on the main process, a line."""
+        self.log(row)
+        if self.main:
+            tqdm.write(text)
+
     def curves(self, metrics: dict[str, float], step: int) -> None:
         """A logged step's numbers, as TensorBoard scalars ``train/NAME``."""
         if self._tb is not None:

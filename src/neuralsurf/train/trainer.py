@@ -10,6 +10,7 @@ torchrun every process renders its share of the step's rays and rank 0 alone wri
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +34,7 @@ from neuralsurf.checkpoint import (
 from neuralsurf.data.spec import DataSpec, fingerprint
 from neuralsurf.device import pick_device
 from neuralsurf.encoding.hashgrid import pack_optimizer_state
+from neuralsurf.field.color import cap_grid
 from neuralsurf.render.occupancy import OccupancyGrid
 from neuralsurf.render.renderer import FieldState, RayRenderer
 from neuralsurf.settings.config import TrainConfig
@@ -83,6 +85,13 @@ class Trainer:
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.scene = data.load("train", cfg.downscale)
+        self.notes: list[str] = []  # choices made from the capture, logged as the run starts
+        if _resume is None:  # a resumed run's config holds them already
+            color, note = cap_grid(cfg.model.color, self.scene.pixel_footprint())
+            if note is not None:
+                cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, color=color))
+                self.cfg = cfg
+                self.notes.append(note)
         self.val_scene = held_out_scene(data, cfg.downscale, self.group.main)
         check_fits(cfg, self.scene, self.val_scene or self.scene)
         self.fingerprint = fingerprint(self.scene)
@@ -316,6 +325,8 @@ class Trainer:
         """
         cfg, main = self.cfg, self.group.main
         self.folder.open(cfg, self.data, self.fingerprint, self.step)
+        for note in self.notes if self.step == 0 else ():
+            self.folder.note({"step": 0, "note": note}, note)
         if main and not (self.run_dir / CHECKPOINT).exists():
             self.save()  # something to roll back to, and to resume from after a crash
         if self.group.active and main:
