@@ -38,19 +38,19 @@ class ColorConfig:
     encoding: Literal["none", "hashgrid"] = "none"
     """``hashgrid``: the network also reads a hash grid of its own at the sample's position (all its
     levels from the first step), for texture finer than the SDF's features hold; ``none``: the SDF's
-    feature alone, as the official code. Its 6 fine levels (128-1024) on 2026-12-25: 15 minutes of
-    DTU scan 24, object 26.19 and 26.06 dB against 25.20 and SSIM 0.86 against 0.817 beside the
-    default; but the demo's torus closes its hole (Chamfer 0.0215 against 0.0033), so it is not the
-    default. Earlier, 15 minutes of DTU scan 24 at 400 px on a 2-core CPU, each run beside one of
-    the default the same day (one on the first day, two on the second, the 2^17 table in one of
-    them): inside DTU's masks 25.18 against 24.17 dB, 25.56 and 25.33 against 24.57; SSIM +0.03 to
-    +0.05; training views +1.1 to +1.4 dB; but the whole held-out image 24.05 against 23.92, 24.19
-    and 24.34 against 24.46: the scenery loses what the object gains (in view 8 the grey of the base
-    plate bleeds onto the white table), with 8-12 % fewer steps. 10 minutes of Spot at 200 px:
-    Chamfer 0.00134 against 0.00128; 15 minutes of the fox at 270 px: held-out PSNR 27.71 against
-    27.18 dB (3 views). Its fine levels alone (6 levels, 128-1024), two DTU runs: object 25.55 and
-    25.50 against 25.23, SSIM 0.835 and 0.840 against 0.814, whole image 25.10 and 23.87 against
-    24.58, in 5918 and 6429 steps against 8929."""
+    feature alone, as the official code. ``neuralangelo-fast`` reads 6 fine levels (128-1024),
+    capped by ``grid_cap``; on 2026-12-25: 15 minutes of DTU scan 24, object 26.19 and 26.06 dB
+    against 25.20 and SSIM 0.86 against 0.817 without; uncapped, the demo's torus closed its hole
+    (Chamfer 0.0215 against 0.0033). Earlier, 15 minutes of DTU scan 24 at 400 px on a 2-core CPU,
+    each run beside one of the default the same day (one on the first day, two on the second, the
+    2^17 table in one of them): inside DTU's masks 25.18 against 24.17 dB, 25.56 and 25.33 against
+    24.57; SSIM +0.03 to +0.05; training views +1.1 to +1.4 dB; but the whole held-out image 24.05
+    against 23.92, 24.19 and 24.34 against 24.46: the scenery loses what the object gains (in view 8
+    the grey of the base plate bleeds onto the white table), with 8-12 % fewer steps. 10 minutes of
+    Spot at 200 px: Chamfer 0.00134 against 0.00128; 15 minutes of the fox at 270 px: held-out PSNR
+    27.71 against 27.18 dB (3 views). Its fine levels alone (6 levels, 128-1024), two DTU runs:
+    object 25.55 and 25.50 against 25.23, SSIM 0.835 and 0.840 against 0.814, whole image 25.10 and
+    23.87 against 24.58, in 5918 and 6429 steps against 8929."""
     grid: HashGridConfig = field(default_factory=_color_grid)
     """Settings of that hash grid over the unit sphere's cube (when ``encoding`` is
     ``hashgrid``)."""

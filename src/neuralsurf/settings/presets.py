@@ -7,10 +7,12 @@
   (``pixel_sampling``), the learning rate decays late and the background has NeuS's 32 samples
   and 10 frequencies, evaluated only behind rays the object does not hide; 2 rounds of 8
   importance samples; the occupancy grid refreshed every 64 steps; renders leave out the
-  samples that carry no weight (``sampling.render_prune_weight``). 10 minutes of Spot at
-  200 px: 8216 steps, Chamfer 0.00096; 15 minutes of DTU scan 24 at 400 px: 8929 steps,
-  held-out PSNR 24.58 dB on its 7 held-out views (object 25.23); 15 minutes of the fox: 7221
-  steps, 27.90 dB on 3 held-out views.
+  samples that carry no weight (``sampling.render_prune_weight``); the colour network reads a
+  hash grid of its own, its levels capped at twice the training pixels' footprint
+  (``model.color.grid_cap``). With that grid (2026-12-25): 10 minutes of Spot at 200 px: 8807
+  steps, Chamfer 0.00096; 15 minutes of DTU scan 24 at 400 px: 11000 and 11138 steps, held-out
+  PSNR 25.41 and 25.81 dB on its 7 held-out views (object 26.19 and 26.06); 15 minutes of the
+  fox: 8962 steps, 28.24 dB on 3 held-out views.
 - ``ag``, ``ag-p``, ``ng``, ``ng-p``: the paper's ablations (analytical/numerical gradients,
   with/without progressive levels) on top of ``neuralangelo-fast`` so each runs on a CPU;
   ``ng-p`` is ``neuralangelo-fast`` itself.
