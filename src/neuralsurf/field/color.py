@@ -94,9 +94,7 @@ def cap_grid(cfg: ColorConfig, footprint: float) -> tuple[ColorConfig, str | Non
         )
     # The same growth: the finest kept level before its rounding, never past the limit.
     finest = cfg.grid.min_res * growth_factor(cfg.grid) ** (len(kept) - 1)
-    grid = replace(
-        cfg.grid, levels=len(kept), max_res=max(kept[-1], min(round(finest), int(limit)))
-    )
+    grid = replace(cfg.grid, levels=len(kept), max_res=min(round(finest), int(limit)))
     now = level_resolutions(grid)
     return replace(cfg, grid=grid), why + (
         f"{len(now)} of its {len(res)} levels kept, "

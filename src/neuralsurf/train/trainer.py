@@ -325,8 +325,9 @@ class Trainer:
         """
         cfg, main = self.cfg, self.group.main
         self.folder.open(cfg, self.data, self.fingerprint, self.step)
-        for note in self.notes if self.step == 0 else ():
-            self.folder.note({"step": 0, "note": note}, note)
+        for note in self.notes:  # said once, in the run's first fit
+            self.folder.note({"step": self.step, "note": note}, note)
+        self.notes.clear()
         if main and not (self.run_dir / CHECKPOINT).exists():
             self.save()  # something to roll back to, and to resume from after a crash
         if self.group.active and main:
